@@ -1,12 +1,16 @@
 //! mocap-engine: the reconstruction engine of mocapd. Pure computation: no threads, no devices, no
 //! files except the format readers and writers, which work on byte slices and `io::Write`.
 //!
+//! - [`calib`]: DLT, checkerboard (Zhang), wand bundle adjustment, floor, calibration file formats.
 //! - [`camera`]: pinhole x Brown-Conrady cameras, typed poses, stage calibration files.
 //! - [`reconstruct`]: correspondence of unlabelled 2D points across cameras, triangulation.
 //! - [`track`]: frame-to-frame tracking that gives each 3D point a persistent id.
 //! - [`formats`]: C3D and CSV writers (and readers).
+//! - [`image`]: 8-bit greyscale images decoded from PNG, JPEG and PGM bytes.
 
+pub mod calib;
 pub mod camera;
 pub mod formats;
+pub mod image;
 pub mod reconstruct;
 pub mod track;

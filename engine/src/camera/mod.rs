@@ -12,6 +12,7 @@
 //! - Poses are named `a_from_b`: `camera_from_world * p_world = p_camera`.
 
 pub mod calibration;
+pub mod jacobian;
 
 use nalgebra::{Isometry3, Point2, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
