@@ -64,8 +64,26 @@ pub struct StageConfig {
     pub marker_radius_m: f64,
     /// Walking speed of the performer along its path, m/s (allowed 0..=2.5; 0 stands still).
     pub walk_speed_m_s: f64,
+    /// What the cameras see: the walking performer, a calibration wand, or an L-frame
+    /// (see [`crate::props`]).
+    pub scenario: Scenario,
+    /// Wand length, end marker to end marker, m (allowed 0.1..=2; scenario `wand`).
+    pub wand_length_m: f64,
     /// The electromagnetic tracker.
     pub tracker: TrackerConfig,
+}
+
+/// What the stage's cameras look at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Scenario {
+    /// The walking performer and its 41 markers.
+    #[default]
+    Walk,
+    /// A 3-marker calibration wand waved through the volume.
+    Wand,
+    /// A 4-marker L-frame lying still on the floor at the origin.
+    Lframe,
 }
 
 /// Settings of the simulated electromagnetic tracker (a Polhemus Liberty with one sensor).
@@ -104,6 +122,8 @@ impl Default for StageConfig {
             drop_probability: 0.0,
             marker_radius_m: 0.007,
             walk_speed_m_s: 1.2,
+            scenario: Scenario::Walk,
+            wand_length_m: 0.5,
             tracker: TrackerConfig::default(),
         }
     }
@@ -170,6 +190,7 @@ impl StageConfig {
         check_f64("drop-probability", self.drop_probability, 0.0, 1.0, "")?;
         check_f64("marker-radius-m", self.marker_radius_m, 0.001, 0.05, " m")?;
         check_f64("walk-speed-m-s", self.walk_speed_m_s, 0.0, 2.5, " m/s")?;
+        check_f64("wand-length-m", self.wand_length_m, 0.1, 2.0, " m")?;
         let t = &self.tracker;
         check_f64("tracker.rate-hz", t.rate_hz, 1.0, 960.0, " Hz")?;
         if !JOINT_NAMES.contains(&t.segment.as_str()) {

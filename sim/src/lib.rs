@@ -12,6 +12,7 @@
 //! - [`config`]: [`StageConfig`] / [`TrackerConfig`] (the `[sim]` TOML section) and [`SimError`].
 //! - [`performer`]: skeleton, procedural gait, marker set, body capsules.
 //! - [`camera`]: the camera ring and the centroid renderer.
+//! - [`props`]: the calibration wand and the L-frame (scenarios `wand` and `lframe`).
 //! - [`tracker`]: the source frame and [`SimLibertyTransport`], the device end of the Liberty wire.
 //! - [`stage`]: [`Stage`], the whole stage, and its ground truth ([`TruthFrame`], [`TrackerTruth`]).
 //! - [`factory`]: [`SimFactory`], the stage's devices behind the `Factory` / `Driver` traits.
@@ -34,11 +35,12 @@ pub mod camera;
 pub mod config;
 pub mod factory;
 pub mod performer;
+pub mod props;
 pub mod stage;
 pub mod tracker;
 
 pub use camera::{MarkerStatus, Scene, SimCameraFrame};
-pub use config::{SimError, StageConfig, TrackerConfig};
+pub use config::{Scenario, SimError, StageConfig, TrackerConfig};
 pub use factory::{SimCameraDriver, SimFactory, SimTrackerDriver};
 pub use performer::Performer;
 pub use stage::{Stage, TrackerMeasurement, TrackerTruth, TruthFrame};

@@ -13,8 +13,9 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
 use crate::camera::{self, frame_seed, MarkerStatus, Scene, SimCameraFrame};
-use crate::config::{SimError, StageConfig};
+use crate::config::{Scenario, SimError, StageConfig};
 use crate::performer::{Performer, Pose, JOINT_NAMES};
+use crate::props;
 use crate::tracker;
 
 /// Camera index used in [`frame_seed`] for the tracker's noise stream (no camera has it).
@@ -104,7 +105,11 @@ impl Stage {
 
     /// Marker names, in the order of [`TruthFrame::markers`].
     pub fn marker_names(&self) -> Vec<String> {
-        self.performer.markers().iter().map(|m| m.name.to_string()).collect()
+        match self.config.scenario {
+            Scenario::Walk => self.performer.markers().iter().map(|m| m.name.to_string()).collect(),
+            Scenario::Wand => props::WAND_MARKER_NAMES.iter().map(|n| n.to_string()).collect(),
+            Scenario::Lframe => props::LFRAME_MARKER_NAMES.iter().map(|n| n.to_string()).collect(),
+        }
     }
 
     /// Joint names, in the order of [`TruthFrame::joints`].
@@ -129,11 +134,25 @@ impl Stage {
 
     /// What the cameras see at tick `tick`: markers and capsules in the world.
     pub fn scene(&self, tick: u64) -> Scene {
-        let pose = self.performer.pose(self.tick_time_s(tick));
-        Scene {
-            markers: self.performer.marker_positions(&pose),
-            capsules: self.performer.world_capsules(&pose),
-            marker_radius_m: self.performer.marker_radius_m(),
+        let t = self.tick_time_s(tick);
+        let radius = self.performer.marker_radius_m();
+        match self.config.scenario {
+            Scenario::Walk => {
+                let pose = self.performer.pose(t);
+                Scene {
+                    markers: self.performer.marker_positions(&pose),
+                    capsules: self.performer.world_capsules(&pose),
+                    marker_radius_m: radius,
+                }
+            }
+            Scenario::Wand => Scene {
+                markers: props::wand_markers(t, self.config.wand_length_m),
+                capsules: Vec::new(),
+                marker_radius_m: radius,
+            },
+            Scenario::Lframe => {
+                Scene { markers: props::lframe_markers(radius), capsules: Vec::new(), marker_radius_m: radius }
+            }
         }
     }
 
@@ -173,11 +192,7 @@ impl Stage {
     pub fn truth(&self, tick: u64) -> TruthFrame {
         let time_s = self.tick_time_s(tick);
         let pose = self.performer.pose(time_s);
-        let scene = Scene {
-            markers: self.performer.marker_positions(&pose),
-            capsules: self.performer.world_capsules(&pose),
-            marker_radius_m: self.performer.marker_radius_m(),
-        };
+        let scene = self.scene(tick);
         let mut seen_by = vec![0u64; scene.markers.len()];
         for cam in 0..self.cameras.len().min(64) {
             let (frame, _) = self.render_scene(cam, tick, &scene);
