@@ -93,12 +93,157 @@ enum MocapCmd {
         /// Output file.
         output: PathBuf,
     },
+    /// Calibrate: a whole stage from a wand take, one camera from checkerboard photos or known points.
+    Calibrate {
+        #[command(subcommand)]
+        what: CalibrateCmd,
+    },
     /// Show what a motion file (C3D, BVH, ASF, AMC, TRC) or a take folder holds.
     Inspect {
         /// The file or take folder.
         file: PathBuf,
         /// Print JSON (keys: format, frames, rate_hz, points, labels, units, analog_channels,
         /// analog_rate_hz, events, joints, processor).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum CalibrateCmd {
+    /// One camera's intrinsics and distortion from photos of a checkerboard.
+    Board {
+        /// The photos (PNG, JPEG, PGM).
+        #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+        images: Vec<PathBuf>,
+        /// Inner corners of the board, COLSxROWS (e.g. 9x6).
+        #[arg(long, value_name = "COLSxROWS")]
+        pattern: String,
+        /// Square size, metres.
+        #[arg(long, value_name = "METRES")]
+        square: f64,
+        /// Output calibration (mocapd TOML; .yml / .xml write OpenCV FileStorage).
+        #[arg(long, value_name = "CAMERA.toml")]
+        out: PathBuf,
+        /// Write the report here as JSON.
+        #[arg(long, value_name = "REPORT.json")]
+        json: Option<PathBuf>,
+        /// Write a per-view error plot here (PNG).
+        #[arg(long, value_name = "FILE.png")]
+        plot: Option<PathBuf>,
+        /// Write the detected corners here (JSON: image, image_size, corners).
+        #[arg(long, value_name = "FILE.json")]
+        corners: Option<PathBuf>,
+        /// Sub-pixel refinement half window, px, as OpenCV's cornerSubPix winSize (default 11, a 23 x 23
+        /// window, as OpenCV's calibration sample uses); 0 = the tight window (11 x 11, shrunk on small
+        /// squares), which fits OpenCV's sample images twice as well.
+        #[arg(long, value_name = "PX")]
+        subpix_half_window: Option<usize>,
+        /// Hold fx = fy (OpenCV's CALIB_FIX_ASPECT_RATIO).
+        #[arg(long)]
+        fix_aspect_ratio: bool,
+    },
+    /// Two cameras from simultaneous checkerboard photos: each camera's lens, then their relative pose.
+    Stereo {
+        /// The left camera's photos.
+        #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+        left: Vec<PathBuf>,
+        /// The right camera's photos, in the same order.
+        #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+        right: Vec<PathBuf>,
+        /// Inner corners, COLSxROWS.
+        #[arg(long, value_name = "COLSxROWS")]
+        pattern: String,
+        /// Square size, metres.
+        #[arg(long, value_name = "METRES")]
+        square: f64,
+        /// Output calibration (two cameras, left at the origin).
+        #[arg(long, value_name = "STEREO.toml")]
+        out: PathBuf,
+        /// Write the report here as JSON.
+        #[arg(long, value_name = "REPORT.json")]
+        json: Option<PathBuf>,
+        /// Sub-pixel refinement half window, px (as for `board`).
+        #[arg(long, value_name = "PX")]
+        subpix_half_window: Option<usize>,
+    },
+    /// One camera from known 3D points and their pixels (CSV columns X,Y,Z,u,v; metres, pixels).
+    Dlt {
+        /// The points CSV.
+        #[arg(long, value_name = "FILE.csv")]
+        points: PathBuf,
+        /// Output calibration.
+        #[arg(long, value_name = "CAMERA.toml")]
+        out: PathBuf,
+        /// Sensor size WIDTHxHEIGHT (default: the points' extent).
+        #[arg(long, value_name = "WxH")]
+        size: Option<String>,
+        /// Camera name in the output.
+        #[arg(long, default_value = "cam0")]
+        name: String,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Bundle-adjust a calibration on 2D observations of unlabelled points (aniposelib's .npz).
+    Refine {
+        /// Starting calibration (mocapd or aniposelib TOML, OpenCV YAML/XML).
+        #[arg(long, value_name = "FILE")]
+        calibration: PathBuf,
+        /// The observations: .npz with p2d (cameras x points x 2, NaN = unseen).
+        #[arg(long, value_name = "FILE.npz")]
+        points: PathBuf,
+        /// Output calibration.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Convert a calibration file: mocapd TOML, aniposelib TOML, OpenCV FileStorage YAML or XML
+    /// (by extension and content; override with --from / --to).
+    Convert {
+        /// Input calibration file.
+        input: PathBuf,
+        /// Output calibration file.
+        output: PathBuf,
+        /// Input format.
+        #[arg(long, value_enum)]
+        from: Option<crate::calibrate::CalFormat>,
+        /// Output format.
+        #[arg(long, value_enum)]
+        to: Option<crate::calibrate::CalFormat>,
+    },
+    /// A whole stage from a take of a 3-marker wand waved through the volume (and an L-frame take for
+    /// the floor and origin).
+    Wand {
+        /// The wand take folder.
+        take_dir: PathBuf,
+        /// Wand length, end marker centre to end marker centre, metres.
+        #[arg(long, value_name = "METRES")]
+        wand_length: f64,
+        /// A take of the L-frame lying on the floor: sets origin, axes and floor.
+        #[arg(long, value_name = "TAKE_DIR")]
+        lframe: Option<PathBuf>,
+        /// Output stage calibration (mocapd TOML).
+        #[arg(long, value_name = "STAGE.toml")]
+        out: PathBuf,
+        /// Report folder (report.json, report.png).
+        #[arg(long, value_name = "DIR")]
+        report: PathBuf,
+        /// Nominal focal length of the lenses, pixels (the starting guess; default: the sensor width).
+        #[arg(long, value_name = "PX")]
+        focal_px: Option<f64>,
+        /// Start from this calibration's intrinsics (poses are ignored).
+        #[arg(long, value_name = "FILE")]
+        initial: Option<PathBuf>,
+        /// Height of the L-frame's marker centres above the floor, metres.
+        #[arg(long, value_name = "METRES", default_value_t = 0.007)]
+        lframe_marker_height: f64,
+        /// Most wand frames in the bundle adjustment (evenly spread over the take).
+        #[arg(long, value_name = "N", default_value_t = 3000)]
+        max_frames: usize,
+        /// Print the report as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -299,6 +444,7 @@ pub fn mocap_main() -> ExitCode {
             }
             Err(e) => fail("mocap", 1, e),
         },
+        MocapCmd::Calibrate { what } => calibrate_main(what),
         MocapCmd::Inspect { file, json } => match crate::inspect::inspect(&file) {
             Ok(i) => {
                 if json {
@@ -310,5 +456,224 @@ pub fn mocap_main() -> ExitCode {
             }
             Err(e) => fail("mocap", 1, e),
         },
+    }
+}
+
+fn write_report<T: serde::Serialize>(path: Option<&Path>, report: &T) -> Result<(), String> {
+    match path {
+        Some(p) => std::fs::write(p, serde_json::to_string_pretty(report).unwrap_or_default())
+            .map_err(|e| format!("cannot write {}: {e}", p.display())),
+        None => Ok(()),
+    }
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("--size `{s}` is not WIDTHxHEIGHT in pixels (e.g. 1280x1024)");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    match (w.trim().parse::<u32>(), h.trim().parse::<u32>()) {
+        (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(bad()),
+    }
+}
+
+fn calibrate_main(what: CalibrateCmd) -> ExitCode {
+    let mut say = |s: &str| eprintln!("mocap calibrate: {s}");
+    match what {
+        CalibrateCmd::Board {
+            images,
+            pattern,
+            square,
+            out,
+            json,
+            plot,
+            corners,
+            subpix_half_window,
+            fix_aspect_ratio,
+        } => {
+            let pattern = match crate::calibrate::parse_pattern(&pattern) {
+                Ok(p) => p,
+                Err(e) => return fail("mocap", EXIT_USAGE, format!("--pattern {e}")),
+            };
+            if !(square.is_finite() && square > 0.0) {
+                return fail("mocap", EXIT_USAGE, format!("--square {square}: give the square size in metres"));
+            }
+            let r = match crate::calibrate::calibrate_board(
+                &images,
+                pattern,
+                square,
+                subpix_half_window,
+                fix_aspect_ratio,
+                &out,
+                corners.as_deref(),
+                &mut say,
+            ) {
+                Ok(r) => r,
+                Err(e) => return fail("mocap", 1, e),
+            };
+            if let Err(e) = write_report(json.as_deref(), &r) {
+                return fail("mocap", 1, e);
+            }
+            if let Some(p) = &plot {
+                if let Err(e) = crate::calibrate::board_plot(&r).save_png(p) {
+                    return fail("mocap", 1, e);
+                }
+            }
+            println!(
+                "calibrated from {} of {} views: RMS {:.4} px, fx {:.3} fy {:.3} cx {:.3} cy {:.3}, dist {:?}; wrote {}",
+                r.views_used,
+                images.len(),
+                r.rms_px,
+                r.fx,
+                r.fy,
+                r.cx,
+                r.cy,
+                r.dist,
+                out.display()
+            );
+            for v in &r.views_rejected {
+                println!("  rejected {}: {}", v.image, v.reason);
+            }
+            ExitCode::SUCCESS
+        }
+        CalibrateCmd::Stereo { left, right, pattern, square, out, json, subpix_half_window } => {
+            let pattern = match crate::calibrate::parse_pattern(&pattern) {
+                Ok(p) => p,
+                Err(e) => return fail("mocap", EXIT_USAGE, format!("--pattern {e}")),
+            };
+            let r = match crate::calibrate::calibrate_stereo(
+                &left,
+                &right,
+                pattern,
+                square,
+                subpix_half_window,
+                &out,
+                &mut say,
+            ) {
+                Ok(r) => r,
+                Err(e) => return fail("mocap", 1, e),
+            };
+            if let Err(e) = write_report(json.as_deref(), &r) {
+                return fail("mocap", 1, e);
+            }
+            println!(
+                "stereo from {} pairs: RMS {:.4} px, baseline {:.5} m, T {:?}; wrote {}",
+                r.pairs_used,
+                r.rms_px,
+                r.baseline_m,
+                r.translation_m,
+                out.display()
+            );
+            ExitCode::SUCCESS
+        }
+        CalibrateCmd::Dlt { points, out, size, name, json } => {
+            let size = match size.as_deref().map(parse_size).transpose() {
+                Ok(s) => s,
+                Err(e) => return fail("mocap", EXIT_USAGE, e),
+            };
+            match crate::calibrate::calibrate_dlt(&points, size, &name, &out) {
+                Ok(r) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                    } else {
+                        println!(
+                            "calibrated from {} points: RMS {:.4} px (linear DLT {:.4} px), fx {:.3} fy {:.3} cx {:.3} cy {:.3}; wrote {}",
+                            r.points, r.rms_px, r.linear_rms_px, r.fx, r.fy, r.cx, r.cy, out.display()
+                        );
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
+        CalibrateCmd::Refine { calibration, points, out, json } => {
+            match crate::calibrate::refine_calibration(&calibration, &points, &out, &mut say) {
+                Ok(r) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                    } else {
+                        println!(
+                            "refined in {:.1} s: median {:.2} -> {:.2} px, 90th percentile {:.1} -> {:.1} px over {} observations; wrote {}",
+                            r.elapsed_s, r.median_px_before, r.median_px_after, r.p90_px_before, r.p90_px_after, r.observations, out.display()
+                        );
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
+        CalibrateCmd::Convert { input, output, from, to } => {
+            match crate::calibrate::convert_calibration(&input, &output, from, to) {
+                Ok(n) => {
+                    println!("wrote {n} camera(s) to {}", output.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
+        CalibrateCmd::Wand {
+            take_dir,
+            wand_length,
+            lframe,
+            out,
+            report,
+            focal_px,
+            initial,
+            lframe_marker_height,
+            max_frames,
+            json,
+        } => {
+            if !(wand_length.is_finite() && wand_length > 0.05 && wand_length < 5.0) {
+                return fail(
+                    "mocap",
+                    EXIT_USAGE,
+                    format!("--wand-length {wand_length}: give the wand's length in metres (0.05..5)"),
+                );
+            }
+            let args = crate::calibrate::WandArgs {
+                take_dir,
+                wand_length_m: wand_length,
+                lframe,
+                out,
+                report,
+                focal_px,
+                initial,
+                lframe_marker_height_m: lframe_marker_height,
+                max_frames,
+            };
+            match crate::calibrate::calibrate_wand(&args, &mut say) {
+                Ok(r) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                    } else {
+                        println!(
+                            "calibrated {} cameras: {:.3} px RMS ({:.3} px median), wand {:.2} mm RMS length error over {} frames, in {:.1} s",
+                            r.cameras.len(),
+                            r.rms_px,
+                            r.median_px,
+                            r.wand.length_rms_error_mm,
+                            r.wand.frames_used,
+                            r.elapsed_s
+                        );
+                        for c in &r.cameras {
+                            println!(
+                                "  {:<8} {:.3} px  {:.3} mm  {} used / {} rejected  coverage {:.0} %",
+                                c.name,
+                                c.image_error_px,
+                                c.world_error_mm,
+                                c.observations_used,
+                                c.observations_rejected,
+                                c.coverage * 100.0
+                            );
+                        }
+                        for w in &r.warnings {
+                            println!("warning: {}", w.message);
+                        }
+                        println!("wrote {} and {}", args.out.display(), args.report.join("report.png").display());
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
     }
 }

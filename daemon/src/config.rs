@@ -49,6 +49,10 @@ pub struct StageSection {
     /// Device selectors to open; empty = every device the stage lists.
     #[serde(default)]
     pub devices: Vec<String>,
+    /// Stage calibration file (mocapd's TOML, as `mocap calibrate wand` writes it); a relative path is
+    /// taken from the configuration file's folder. Absent: the simulator's own (true) cameras.
+    #[serde(default)]
+    pub calibration: Option<PathBuf>,
 }
 
 /// Stage kinds.
@@ -141,7 +145,13 @@ impl Config {
             Some(p) => {
                 let text =
                     std::fs::read_to_string(p).map_err(|source| ConfigError::Read { path: p.to_path_buf(), source })?;
-                Ok((Config::parse(&text, &p.display().to_string())?, text))
+                let mut cfg = Config::parse(&text, &p.display().to_string())?;
+                if let (Some(cal), Some(dir)) = (&cfg.stage.calibration, p.parent()) {
+                    if cal.is_relative() {
+                        cfg.stage.calibration = Some(dir.join(cal));
+                    }
+                }
+                Ok((cfg, text))
             }
         }
     }

@@ -8,6 +8,7 @@
 //! protocol, VRPN and OSC/VMC.
 
 pub mod bus;
+pub mod calibrate;
 pub mod cli;
 pub mod config;
 pub mod convert;
@@ -16,6 +17,7 @@ pub mod evaluate;
 pub mod export;
 pub mod inspect;
 pub mod pipeline;
+pub mod plot;
 pub mod run;
 pub mod stream;
 pub mod take;

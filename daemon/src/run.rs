@@ -58,6 +58,9 @@ pub enum RunError {
     /// A camera has no entry in the calibration.
     #[error("camera {0} is not in the stage calibration: calibrate it or remove it from [stage] devices")]
     Uncalibrated(String),
+    /// The stage calibration file could not be read.
+    #[error("stage calibration: {0} (fix [stage] calibration, or remove it to use the simulator's cameras)")]
+    Calibration(String),
     /// A bad selector in the configuration.
     #[error("{0}")]
     Selector(String),
@@ -182,7 +185,14 @@ pub fn run(
     }
     // 2. The stage.
     let stage = Arc::new(Stage::new(cfg.sim.clone()).map_err(|e| RunError::Stage(e.to_string()))?);
-    let stage_cal = stage.calibration();
+    let stage_cal = match &cfg.stage.calibration {
+        None => stage.calibration(),
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| RunError::Calibration(format!("cannot read {}: {e}", path.display())))?;
+            Calibration::from_toml(&text).map_err(|e| RunError::Calibration(format!("{}: {e}", path.display())))?
+        }
+    };
     let rate = cfg.sim.rate_hz;
     let start = monotonic_now().plus_ns(200_000_000);
     let factory = SimFactory::new(stage.clone(), start);

@@ -184,3 +184,196 @@ fn convert_c3d_to_trc_and_c3d() {
     let line = one_error_line(&out);
     assert!(line.contains("not supported"), "{line}");
 }
+
+/// `mocap calibrate convert`: OpenCV's published left camera survives YAML -> mocapd TOML -> XML ->
+/// mocapd TOML exactly (17 significant digits everywhere); aniposelib's 12 cameras go to mocapd TOML
+/// and back with every projection kept (to 1e-9 relative: the rotation passes through a quaternion); an
+/// OpenCV file that holds no camera and a 12-camera rig written as OpenCV are one-line errors.
+#[test]
+#[allow(clippy::float_cmp)] // exact by design: 17 significant digits round-trip bit for bit
+fn calibrate_convert_between_formats() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let mocap = || Command::new(env!("CARGO_BIN_EXE_mocap"));
+    let run = |args: &[&std::path::Path]| {
+        let out = mocap().args(["calibrate", "convert"]).args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    let yml = data.join("calib/opencv_samples_data/left_intrinsics.yml");
+    let (t1, x, t2) = (dir.path().join("a.toml"), dir.path().join("b.xml"), dir.path().join("c.toml"));
+    run(&[&yml, &t1]);
+    run(&[&t1, &x]);
+    run(&[&x, &t2]);
+    let read = |p: &std::path::Path| {
+        mocap_engine::camera::calibration::Calibration::from_toml(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (a, c) = (read(&t1), read(&t2));
+    assert_eq!(a, c);
+    let k = a.cameras[0].intrinsics;
+    assert_eq!((k.fx, k.cx, k.cy), (535.915_733_961_632, 342.283_154_733_083_73, 235.570_829_097_881_73));
+    assert_eq!(a.cameras[0].distortion.k1, -0.266_372_609_096_606_8);
+
+    let ani = data.join("calib/aniposelib_mouse-outdoor_12cam/calibration_right_4_10_2026_adjusted.toml");
+    let (m, back) = (dir.path().join("m.toml"), dir.path().join("back.toml"));
+    run(&[&ani, &m]);
+    let out = mocap().args(["calibrate", "convert", "--to", "anipose"]).arg(&m).arg(&back).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let original =
+        mocap_engine::calib::anipose::parse_calibration_toml(&std::fs::read_to_string(&ani).unwrap()).unwrap();
+    let again = mocap_engine::calib::anipose::parse_calibration_toml(&std::fs::read_to_string(&back).unwrap()).unwrap();
+    assert_eq!(original.cameras.len(), 12);
+    let p = nalgebra::Point3::new(0.02, -0.15, 0.5);
+    for (o, g) in original.cameras.iter().zip(&again.cameras) {
+        assert_eq!(o.name, g.name);
+        let (po, pg) = (o.project(&p), g.project(&p));
+        if let (Some(po), Some(pg)) = (po, pg) {
+            assert!((po - pg).norm() < 1e-9 * (1.0 + po.coords.norm()), "{}: {po} vs {pg}", o.name);
+        }
+    }
+
+    let out = mocap()
+        .args(["calibrate", "convert"])
+        .arg(data.join("calib/opencv_samples_data/stereo_calib.xml"))
+        .arg(dir.path().join("x.toml"))
+        .output()
+        .unwrap();
+    assert!(one_error_line(&out).contains("no camera_matrix"));
+    let out = mocap().args(["calibrate", "convert"]).arg(&m).arg(dir.path().join("x.yml")).output().unwrap();
+    assert!(one_error_line(&out).contains("one camera or a stereo pair"));
+}
+
+fn last_error_line(out: &std::process::Output) -> String {
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    let line = err.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or_default().to_string();
+    assert!(line.starts_with("mocap: error:"), "{err}");
+    line
+}
+
+/// `mocap calibrate board` on OpenCV's 13 left images reproduces OpenCV's numbers (shared/data's
+/// README, OpenCV 5.1 and 4.14 with its calibration sample's 23 x 23 corner window): fx, fy within
+/// 0.5 % of 536.07 / 536.02, cx, cy within 2 px of 342.37 / 235.54, RMS within 5 % of 0.4088 px; all 13
+/// boards found; left02 the worst view (OpenCV: 1.22 px). Bad input: an image that is not an image, a
+/// board searched at the wrong size, a picture with no board: each says which and why.
+#[test]
+fn calibrate_board_matches_opencv_and_explains_bad_input() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = data.join("calib/opencv_samples_data");
+    let images: Vec<_> =
+        [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14].iter().map(|k| d.join(format!("left{k:02}.jpg"))).collect();
+    let (out, json, png) = (dir.path().join("left.toml"), dir.path().join("left.json"), dir.path().join("left.png"));
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap"))
+        .args(["calibrate", "board", "--pattern", "9x6", "--square", "0.025", "--images"])
+        .args(&images)
+        .arg("--out")
+        .arg(&out)
+        .arg("--json")
+        .arg(&json)
+        .arg("--plot")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let f = |k: &str| r[k].as_f64().unwrap();
+    assert!((f("fx") / 536.0742 - 1.0).abs() < 0.005 && (f("fy") / 536.0171 - 1.0).abs() < 0.005, "{r}");
+    assert!((f("cx") - 342.3700).abs() < 2.0 && (f("cy") - 235.5376).abs() < 2.0, "{r}");
+    assert!((f("rms_px") / 0.408774 - 1.0).abs() < 0.05, "{r}");
+    assert_eq!(r["views_used"].as_u64(), Some(13));
+    assert_eq!(r["views_rejected"].as_array().unwrap().len(), 0);
+    assert_eq!(r["dist"].as_array().unwrap().len(), 5);
+    let per_view = r["per_view_rms_px"].as_array().unwrap();
+    let worst =
+        per_view.iter().max_by(|a, b| a["rms_px"].as_f64().unwrap().total_cmp(&b["rms_px"].as_f64().unwrap())).unwrap();
+    assert!(worst["image"].as_str().unwrap().ends_with("left02.jpg"), "{worst}");
+    assert!((worst["rms_px"].as_f64().unwrap() - 1.220).abs() < 0.05, "{worst}");
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let cal =
+        mocap_engine::camera::calibration::Calibration::from_toml(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!((cal.cameras[0].width, cal.cameras[0].height), (640, 480));
+
+    let board = |imgs: &[std::path::PathBuf], pattern: &str| {
+        Command::new(env!("CARGO_BIN_EXE_mocap"))
+            .args(["calibrate", "board", "--square", "0.025", "--pattern", pattern, "--images"])
+            .args(imgs)
+            .arg("--out")
+            .arg(dir.path().join("x.toml"))
+            .output()
+            .unwrap()
+    };
+    let not_image = dir.path().join("notes.jpg");
+    std::fs::write(&not_image, "these are not pixels\n").unwrap();
+    let line = last_error_line(&board(std::slice::from_ref(&not_image), "9x6"));
+    assert!(line.contains("notes.jpg") && line.contains("not an image"), "{line}");
+    let line = last_error_line(&board(&images[..3], "10x6"));
+    assert!(line.contains("found a 9x6 grid") && line.contains("expected 10x6"), "{line}");
+    let line = last_error_line(&board(&[d.join("detect_blob.png")], "9x6"));
+    assert!(line.contains("no checkerboard visible"), "{line}");
+    let line = last_error_line(&board(&images[..3], "9by6"));
+    assert!(line.contains("COLSxROWS"), "{line}");
+    assert!(!dir.path().join("x.toml").exists());
+}
+
+/// `mocap calibrate dlt` recovers a known camera from 40 exact 3D-2D pairs (to 1e-6 px RMS and
+/// 1e-6 relative focal length: the data is exact to 1e-12 px as written), and a bad CSV row is named by
+/// its line number.
+#[test]
+fn calibrate_dlt_recovers_a_camera_and_names_bad_rows() {
+    use mocap_engine::camera::{CameraFromWorld, CameraModel, Distortion, Intrinsics};
+    use nalgebra::{Point3, Vector3};
+    let cam = CameraModel {
+        name: "c".into(),
+        width: 1280,
+        height: 1024,
+        intrinsics: Intrinsics { fx: 1150.0, fy: 1148.0, cx: 641.0, cy: 509.0, skew: 0.0 },
+        distortion: Distortion { k1: -0.06, k2: 0.015, p1: 0.0, p2: 0.0, k3: 0.0 },
+        camera_from_world: CameraFromWorld::look_at(
+            &Point3::new(4.0, 1.0, 2.5),
+            &Point3::new(0.0, 0.0, 0.9),
+            &Vector3::z(),
+        ),
+    };
+    let mut csv = String::from("X,Y,Z,u,v\n");
+    let mut k = 0u64;
+    let mut next = || {
+        k = k.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (k >> 11) as f64 / (1u64 << 53) as f64
+    };
+    for _ in 0..40 {
+        let p = Point3::new(next() * 2.0 - 1.0, next() * 2.0 - 1.0, next() * 1.8);
+        let px = cam.project(&p).unwrap();
+        csv.push_str(&format!("{:.15},{:.15},{:.15},{:.12},{:.12}\n", p.x, p.y, p.z, px.x, px.y));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (points, out) = (dir.path().join("points.csv"), dir.path().join("cam.toml"));
+    std::fs::write(&points, &csv).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap"))
+        .args(["calibrate", "dlt", "--size", "1280x1024", "--json", "--points"])
+        .arg(&points)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(r["rms_px"].as_f64().unwrap() < 1e-6, "{r}");
+    let got =
+        mocap_engine::camera::calibration::Calibration::from_toml(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let g = &got.cameras[0];
+    assert!((g.intrinsics.fx / 1150.0 - 1.0).abs() < 1e-6 && (g.intrinsics.fy / 1148.0 - 1.0).abs() < 1e-6);
+    assert!((g.center() - cam.center()).norm() < 1e-6);
+
+    let mut lines: Vec<&str> = csv.lines().collect();
+    lines[7] = "0.1,0.2,abc,100,200";
+    std::fs::write(&points, lines.join("\n")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap"))
+        .args(["calibrate", "dlt", "--points"])
+        .arg(&points)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let line = one_error_line(&o);
+    assert!(line.contains("line 8") && line.contains("abc"), "{line}");
+}
