@@ -89,16 +89,9 @@ pub struct CameraReport {
     pub observations_rejected: usize,
     /// Fraction of the image (a 16 x 12 grid) with at least one used observation.
     pub coverage: f64,
-    /// Calibrated focal lengths and principal point, px.
-    pub fx: f64,
-    /// Focal length y, px.
-    pub fy: f64,
-    /// Principal point x, px.
-    pub cx: f64,
-    /// Principal point y, px.
-    pub cy: f64,
-    /// Distortion k1, k2, p1, p2, k3.
-    pub dist: [f64; 5],
+    /// The lens: `fx`, `fy`, `cx`, `cy`, `dist` in the JSON.
+    #[serde(flatten)]
+    pub lens: LensFigures,
     /// Camera centre in the world, m.
     pub centre_m: [f64; 3],
     #[serde(skip)]
@@ -144,6 +137,37 @@ pub struct WandReport {
     pub iterations: usize,
     /// Wall time, s.
     pub elapsed_s: f64,
+}
+
+/// A lens as the reports give it: `fx`, `fy`, `cx`, `cy` (px) and `dist` (k1, k2, p1, p2, k3).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LensFigures {
+    /// Focal length x, px.
+    pub fx: f64,
+    /// Focal length y, px.
+    pub fy: f64,
+    /// Principal point x, px.
+    pub cx: f64,
+    /// Principal point y, px.
+    pub cy: f64,
+    /// Distortion, OpenCV order: k1, k2, p1, p2, k3.
+    pub dist: [f64; 5],
+}
+
+impl LensFigures {
+    /// The figures of a lens.
+    pub fn of(k: &Intrinsics, d: &Distortion) -> LensFigures {
+        LensFigures { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy, dist: [d.k1, d.k2, d.p1, d.p2, d.k3] }
+    }
+
+    /// Back to a lens (skew 0).
+    pub fn lens(&self) -> mocap_engine::calib::zhang::Lens {
+        let d = self.dist;
+        mocap_engine::calib::zhang::Lens {
+            intrinsics: Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy, skew: 0.0 },
+            distortion: Distortion { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] },
+        }
+    }
 }
 
 /// Per camera slot of a take: its name and sensor size, and per genlock tick the blobs of each slot.
@@ -464,11 +488,7 @@ fn camera_reports(
                 observations_used: stats.used,
                 observations_rejected: stats.rejected,
                 coverage: cells[c].iter().filter(|v| **v > 0.0).count() as f64 / cells[c].len() as f64,
-                fx: k.fx,
-                fy: k.fy,
-                cx: k.cx,
-                cy: k.cy,
-                dist: [d.k1, d.k2, d.p1, d.p2, d.k3],
+                lens: LensFigures::of(&k, &d),
                 centre_m: [centre.x, centre.y, centre.z],
                 coverage_cells: cells[c].clone(),
             }
@@ -665,16 +685,9 @@ pub struct ViewRms {
 pub struct BoardReport {
     /// RMS reprojection error over all used corners, px (as OpenCV's calibrateCamera returns it).
     pub rms_px: f64,
-    /// Focal length x, px.
-    pub fx: f64,
-    /// Focal length y, px.
-    pub fy: f64,
-    /// Principal point x, px.
-    pub cx: f64,
-    /// Principal point y, px.
-    pub cy: f64,
-    /// Distortion, OpenCV order: k1, k2, p1, p2, k3.
-    pub dist: [f64; 5],
+    /// The lens: `fx`, `fy`, `cx`, `cy`, `dist` in the JSON.
+    #[serde(flatten)]
+    pub lens: LensFigures,
     /// Image size, px.
     pub image_size: [u32; 2],
     /// Number of views used.
@@ -818,11 +831,7 @@ pub fn calibrate_board(
     write_file(out, Calibration { cameras: vec![camera] }.to_toml().as_bytes())?;
     Ok(BoardReport {
         rms_px: cal.rms_px,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        dist: [d.k1, d.k2, d.p1, d.p2, d.k3],
+        lens: LensFigures::of(&k, &d),
         image_size: [cal.image_size.0, cal.image_size.1],
         views_used: cal.views_used.len(),
         views_rejected: rejected,
@@ -844,7 +853,7 @@ pub fn board_plot(r: &BoardReport) -> Canvas {
     plot::bar_chart(
         &mut c,
         (10, 10, 990, 410),
-        &format!("PER-VIEW RMS (PX); ALL {:.3} PX, FX {:.1} FY {:.1}", r.rms_px, r.fx, r.fy),
+        &format!("PER-VIEW RMS (PX); ALL {:.3} PX, FX {:.1} FY {:.1}", r.rms_px, r.lens.fx, r.lens.fy),
         &labels,
         &values,
         Some(3.0 * r.rms_px),
@@ -898,11 +907,7 @@ pub fn calibrate_stereo(
     let opts = board_options(subpix_half_window);
     let lv = board_views(left, pattern, &opts, &mut |_| {})?;
     let rv = board_views(right, pattern, &opts, &mut |_| {})?;
-    let lens = |b: &BoardReport| mocap_engine::calib::zhang::Lens {
-        intrinsics: Intrinsics { fx: b.fx, fy: b.fy, cx: b.cx, cy: b.cy, skew: 0.0 },
-        distortion: Distortion { k1: b.dist[0], k2: b.dist[1], p1: b.dist[2], p2: b.dist[3], k3: b.dist[4] },
-    };
-    let (ll, rl) = (lens(&l), lens(&r));
+    let (ll, rl) = (l.lens.lens(), r.lens.lens());
     let st = solve(&ll, &rl, &lv, &rv, pattern, square_m).map_err(|e| CalibrateError::Input(e.to_string()))?;
     let cam =
         |name: &str, b: &BoardReport, lens: &mocap_engine::calib::zhang::Lens, pose: Isometry3<f64>| CameraModel {
@@ -935,16 +940,9 @@ pub struct DltReport {
     pub rms_px: f64,
     /// RMS of the linear DLT before refinement, px.
     pub linear_rms_px: f64,
-    /// Focal length x, px.
-    pub fx: f64,
-    /// Focal length y, px.
-    pub fy: f64,
-    /// Principal point x, px.
-    pub cx: f64,
-    /// Principal point y, px.
-    pub cy: f64,
-    /// Distortion k1, k2, p1, p2, k3.
-    pub dist: [f64; 5],
+    /// The lens: `fx`, `fy`, `cx`, `cy`, `dist` in the JSON.
+    #[serde(flatten)]
+    pub lens: LensFigures,
     /// Camera centre in the points' frame, m.
     pub centre_m: [f64; 3],
     /// Points used.
@@ -980,11 +978,7 @@ pub fn calibrate_dlt(
     Ok(DltReport {
         rms_px: res.rms_px,
         linear_rms_px: res.linear.rms_px,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        dist: [d.k1, d.k2, d.p1, d.p2, d.k3],
+        lens: LensFigures::of(&k, &d),
         centre_m: [centre.x, centre.y, centre.z],
         points: pairs.len(),
         residuals_px: res.residuals.iter().map(|r| r.norm()).collect(),

@@ -523,11 +523,11 @@ fn calibrate_main(what: CalibrateCmd) -> ExitCode {
                 r.views_used,
                 images.len(),
                 r.rms_px,
-                r.fx,
-                r.fy,
-                r.cx,
-                r.cy,
-                r.dist,
+                r.lens.fx,
+                r.lens.fy,
+                r.lens.cx,
+                r.lens.cy,
+                r.lens.dist,
                 out.display()
             );
             for v in &r.views_rejected {
@@ -577,7 +577,7 @@ fn calibrate_main(what: CalibrateCmd) -> ExitCode {
                     } else {
                         println!(
                             "calibrated from {} points: RMS {:.4} px (linear DLT {:.4} px), fx {:.3} fy {:.3} cx {:.3} cy {:.3}; wrote {}",
-                            r.points, r.rms_px, r.linear_rms_px, r.fx, r.fy, r.cx, r.cy, out.display()
+                            r.points, r.rms_px, r.linear_rms_px, r.lens.fx, r.lens.fy, r.lens.cx, r.lens.cy, out.display()
                         );
                     }
                     ExitCode::SUCCESS

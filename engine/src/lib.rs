@@ -14,3 +14,6 @@ pub mod formats;
 pub mod image;
 pub mod reconstruct;
 pub mod track;
+
+#[cfg(test)]
+mod test_ring;

@@ -1384,7 +1384,7 @@ pub fn refine_from_observations(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{Distortion, Intrinsics};
+    use crate::camera::Distortion;
     use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
     use rand::{Rng, SeedableRng};
     use rand_distr::{Distribution, Normal, UnitSphere};
@@ -1394,20 +1394,14 @@ mod tests {
     const WAND: [f64; 3] = [0.0, 0.2, 0.5];
 
     fn ring_cameras(n: usize) -> Vec<CameraModel> {
-        (0..n)
-            .map(|i| {
-                let a = i as f64 * std::f64::consts::TAU / n as f64;
-                let eye = Point3::new(4.0 * a.cos(), 4.0 * a.sin(), 2.5 + 0.3 * (i % 2) as f64);
-                CameraModel {
-                    name: format!("cam{i}"),
-                    width: 1280,
-                    height: 1024,
-                    intrinsics: Intrinsics { fx: 1100.0, fy: 1100.0, cx: 639.5, cy: 511.5, skew: 0.0 },
-                    distortion: Distortion { k1: -0.08, k2: 0.02, p1: 0.0, p2: 0.0, k3: 0.0 },
-                    camera_from_world: CameraFromWorld::look_at(&eye, &Point3::new(0.0, 0.0, 1.0), &Vector3::z()),
-                }
-            })
-            .collect()
+        crate::test_ring::Ring {
+            radius_m: 4.0,
+            heights_m: [2.5, 2.8],
+            focal_px: 1100.0,
+            distortion: Distortion { k1: -0.08, k2: 0.02, p1: 0.0, p2: 0.0, k3: 0.0 },
+            target_z_m: 1.0,
+        }
+        .cameras(n)
     }
 
     struct Scene {

@@ -584,23 +584,17 @@ pub fn solve_wand(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{Distortion, Intrinsics};
+    use crate::camera::Distortion;
 
     fn ring(n: usize) -> Vec<CameraModel> {
-        (0..n)
-            .map(|i| {
-                let a = std::f64::consts::TAU * i as f64 / n as f64;
-                let eye = Point3::new(4.0 * a.cos(), 4.0 * a.sin(), 2.3 + 0.4 * (i % 2) as f64);
-                CameraModel {
-                    name: format!("cam{i}"),
-                    width: 1280,
-                    height: 1024,
-                    intrinsics: Intrinsics { fx: 1150.0, fy: 1150.0, cx: 639.5, cy: 511.5, skew: 0.0 },
-                    distortion: Distortion::default(),
-                    camera_from_world: CameraFromWorld::look_at(&eye, &Point3::new(0.0, 0.0, 0.9), &Vector3::z()),
-                }
-            })
-            .collect()
+        crate::test_ring::Ring {
+            radius_m: 4.0,
+            heights_m: [2.3, 2.7],
+            focal_px: 1150.0,
+            distortion: Distortion::default(),
+            target_z_m: 0.9,
+        }
+        .cameras(n)
     }
 
     fn wand(k: usize) -> [Point3<f64>; 3] {
