@@ -58,6 +58,8 @@ pub struct WandArgs {
     pub wand_length_m: f64,
     /// The L-frame take, if any.
     pub lframe: Option<PathBuf>,
+    /// A take of markers lying on the floor (no L-frame): sets the floor only.
+    pub floor: Option<PathBuf>,
     /// Output stage calibration.
     pub out: PathBuf,
     /// Report folder.
@@ -131,6 +133,8 @@ pub struct WandReport {
     pub wand: WandFigures,
     /// The L-frame fit (absent without `--lframe`).
     pub floor: Option<LFrameFit>,
+    /// The floor-plane fit (with `--floor`).
+    pub floor_plane: Option<floor::PlaneFit>,
     /// Warnings: usable but suspicious.
     pub warnings: Vec<Warning>,
     /// Bundle-adjustment iterations.
@@ -297,8 +301,36 @@ pub fn calibrate_wand(args: &WandArgs, say: &mut dyn FnMut(&str)) -> Result<Wand
     // The floor.
     let mut warnings = Vec::new();
     let mut fit = None;
-    let new_from_old = match &args.lframe {
-        Some(dir) => {
+    let mut plane = None;
+    if args.lframe.is_some() && args.floor.is_some() {
+        return Err(CalibrateError::Input("give --lframe or --floor, not both".into()));
+    }
+    let new_from_old = match (&args.lframe, &args.floor) {
+        (None, Some(dir)) => {
+            let ftake = TakeContents::read(dir)?;
+            let markers = lframe_points(&ftake, &cameras)?;
+            let centres: Vec<Point3<f64>> = cameras.iter().map(|c| c.center()).collect();
+            let (t, f) = floor::plane_world(&markers, args.lframe_marker_height_m, &centres)?;
+            say(&format!("floor plane from {} markers, {:.2} mm RMS off the plane", f.markers, f.plane_rms_m * 1e3));
+            if f.plane_rms_m > 0.003 {
+                warnings.push(Warning {
+                    camera: None,
+                    message: format!(
+                        "the floor markers are {:.1} mm RMS off a plane: are they all on the floor?",
+                        f.plane_rms_m * 1e3
+                    ),
+                });
+            }
+            warnings.push(Warning {
+                camera: None,
+                message: "--floor sets the floor only: the origin (under the markers' centroid) and the x axis are \
+                          arbitrary; use an L-frame to set them"
+                    .into(),
+            });
+            plane = Some(f);
+            t
+        }
+        (Some(dir), _) => {
             let ltake = TakeContents::read(dir)?;
             let markers = lframe_points(&ltake, &cameras)?;
             let frame = LFrame { marker_height_m: args.lframe_marker_height_m, ..LFrame::default() };
@@ -314,7 +346,7 @@ pub fn calibrate_wand(args: &WandArgs, say: &mut dyn FnMut(&str)) -> Result<Wand
             fit = Some(f);
             t
         }
-        None => {
+        (None, None) => {
             warnings.push(Warning {
                 camera: None,
                 message: "no --lframe: the floor and origin are a guess (z up from the cameras' mounting, \
@@ -358,6 +390,7 @@ pub fn calibrate_wand(args: &WandArgs, say: &mut dyn FnMut(&str)) -> Result<Wand
         median_px_before: sol.bundle.before.median_px,
         wand,
         floor: fit,
+        floor_plane: plane,
         warnings,
         iterations: sol.bundle.iterations,
         elapsed_s: started.elapsed().as_secs_f64(),
@@ -380,7 +413,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CalibrateError> {
         .map_err(|e| CalibrateError::Write { path: path.display().to_string(), detail: e.to_string() })
 }
 
-/// The static markers of an L-frame take: every frame reconstructed with the new cameras, points
+/// The static markers of an L-frame (or floor-marker) take: every frame reconstructed with the new cameras, points
 /// clustered (within 1 cm), clusters seen in at least a third of the frames averaged.
 fn lframe_points(take: &TakeContents, cameras: &[CameraModel]) -> Result<Vec<Point3<f64>>, CalibrateError> {
     let views = take_views(take)?;

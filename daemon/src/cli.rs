@@ -225,6 +225,9 @@ enum CalibrateCmd {
         /// A take of the L-frame lying on the floor: sets origin, axes and floor.
         #[arg(long, value_name = "TAKE_DIR")]
         lframe: Option<PathBuf>,
+        /// Instead of an L-frame: a take of 3+ markers lying on the floor (sets the floor only).
+        #[arg(long, value_name = "TAKE_DIR")]
+        floor: Option<PathBuf>,
         /// Output stage calibration (mocapd TOML).
         #[arg(long, value_name = "STAGE.toml")]
         out: PathBuf,
@@ -614,6 +617,7 @@ fn calibrate_main(what: CalibrateCmd) -> ExitCode {
             take_dir,
             wand_length,
             lframe,
+            floor,
             out,
             report,
             focal_px,
@@ -633,6 +637,7 @@ fn calibrate_main(what: CalibrateCmd) -> ExitCode {
                 take_dir,
                 wand_length_m: wand_length,
                 lframe,
+                floor,
                 out,
                 report,
                 focal_px,

@@ -112,6 +112,33 @@ fn wand_and_lframe_calibrate_the_stage_to_truth() {
     assert!(tilt < 0.05, "floor tilted by {tilt:.4} deg");
     assert!(height < 1e-3 && t.norm() < 1e-3, "origin off by {:.3} mm", t.norm() * 1e3);
 
+    // --floor instead of --lframe: the L-frame's four markers as plain floor markers set the floor
+    // (tilt and height, same tolerances); the origin and heading are arbitrary, so only the plane is
+    // compared: every true camera's height above the floor is kept within 1 mm.
+    let plane_toml = tmp.path().join("plane.toml");
+    let out = Command::new(binary("mocap"))
+        .args(["calibrate", "wand"])
+        .arg(&wand)
+        .args(["--wand-length", "0.5", "--focal-px", "1150", "--json", "--floor"])
+        .arg(&lframe)
+        .arg("--out")
+        .arg(&plane_toml)
+        .arg("--report")
+        .arg(tmp.path().join("report-plane"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["floor_plane"]["markers"].as_u64(), Some(4), "{}", r["floor_plane"]);
+    let plane = Calibration::from_toml(&std::fs::read_to_string(&plane_toml).unwrap()).unwrap();
+    for (g, w) in plane.cameras.iter().zip(&want.cameras) {
+        let dz = (g.center().z - w.center().z).abs();
+        assert!(dz < 1e-3, "{}: height above the floor off by {:.3} mm", g.name, dz * 1e3);
+        let tilt = (g.camera_from_world.0.rotation.inverse() * Vector3::z()).z.acos().to_degrees()
+            - (w.camera_from_world.0.rotation.inverse() * Vector3::z()).z.acos().to_degrees();
+        assert!(tilt.abs() < 0.05, "{}: optical axis elevation off by {tilt:.4} deg", g.name);
+    }
+
     // The daemon loads the stage file: the walking performer reconstructs as well as with the truth
     // (0.8 mm RMS with the true cameras; 1.2 mm allows the calibration's sub-millimetre errors).
     let config = tmp.path().join("walk.toml");

@@ -138,6 +138,61 @@ pub fn lframe_world(
     Ok((old_from_new.inverse(), fit))
 }
 
+/// How a floor plane was fitted to markers lying on the floor.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PlaneFit {
+    /// Markers used.
+    pub markers: usize,
+    /// RMS distance of the markers from the plane, m.
+    pub plane_rms_m: f64,
+}
+
+/// The world a plane of floor markers defines (no L-frame): +z the plane's normal towards the cameras,
+/// origin under the markers' centroid on the floor (marker centres `marker_height_m` above it), +x the
+/// old frame's x axis projected onto the floor (the reference camera's image right, on a fresh
+/// calibration). Needs 3+ markers not all on one line.
+pub fn plane_world(
+    markers: &[Point3<f64>],
+    marker_height_m: f64,
+    camera_centres: &[Point3<f64>],
+) -> Result<(Isometry3<f64>, PlaneFit), FloorError> {
+    if markers.len() < 3 {
+        return Err(FloorError::NotFound(format!(
+            "{} floor marker(s) reconstructed, a plane needs 3 or more: place more markers on the floor",
+            markers.len()
+        )));
+    }
+    let n = markers.len() as f64;
+    let c = markers.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let cov: Matrix3<f64> = markers.iter().map(|p| (p.coords - c) * (p.coords - c).transpose()).sum();
+    let eig = cov.symmetric_eigen();
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    let (smallest, middle) = (eig.eigenvalues[idx[0]], eig.eigenvalues[idx[1]]);
+    // Their spread across the best line through them (standard deviation) must be 5 cm or more, or the
+    // plane's tilt about that line is undetermined.
+    if (middle.max(0.0) / n).sqrt() < 0.05 {
+        return Err(FloorError::NotFound(
+            "the floor markers lie (nearly) on one line: spread them over the floor, 10 cm or more off any line".into(),
+        ));
+    }
+    let mut z: Vector3<f64> = eig.eigenvectors.column(idx[0]).into();
+    let mean_cam =
+        camera_centres.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / camera_centres.len().max(1) as f64;
+    if (mean_cam - c).dot(&z) < 0.0 {
+        z = -z;
+    }
+    let x0 = if z.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let x = (x0 - z * z.dot(&x0)).normalize();
+    let y = z.cross(&x);
+    let rot =
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
+    let origin = c - z * marker_height_m;
+    let old_from_new = Isometry3::from_parts(Translation3::from(origin), rot);
+    let fit = PlaneFit { markers: markers.len(), plane_rms_m: (smallest.max(0.0) / n).sqrt() };
+    Ok((old_from_new.inverse(), fit))
+}
+
 /// Move cameras into a new world: `camera_from_new = camera_from_old * old_from_new`.
 pub fn move_cameras(cameras: &mut [CameraModel], new_from_old: &Isometry3<f64>) {
     let old_from_new = new_from_old.inverse();
@@ -259,6 +314,25 @@ mod tests {
         let err = new_from_old * old_from_world;
         assert!(err.translation.vector.norm() < 1e-12 && err.rotation.angle() < 1e-12, "{err:?}");
         assert!((fit.arm_angle_deg - 90.0).abs() < 1e-9 && (fit.scale_ratio - 1.0).abs() < 1e-12);
+    }
+
+    /// Floor markers seen in a tilted, moved frame give back the floor: z = 0 at the markers' base,
+    /// +z towards the cameras; collinear markers are refused.
+    #[test]
+    fn plane_recovers_the_floor() {
+        let old_from_world =
+            Isometry3::from_parts(Translation3::new(0.3, -1.2, 2.0), UnitQuaternion::from_euler_angles(0.4, -1.1, 2.0));
+        let floor = [(0.0, 0.0), (1.0, 0.2), (-0.5, 0.8), (0.3, -1.1)];
+        let seen: Vec<Point3<f64>> = floor.iter().map(|&(x, y)| old_from_world * Point3::new(x, y, 0.007)).collect();
+        let cams = [old_from_world * Point3::new(3.0, 3.0, 2.5)];
+        let (new_from_old, fit) = plane_world(&seen, 0.007, &cams).unwrap();
+        assert!(fit.plane_rms_m < 1e-7); // sqrt of an eigenvalue that is round-off (1e-16)
+        for p in &seen {
+            assert!(((new_from_old * p).z - 0.007).abs() < 1e-12);
+        }
+        assert!((new_from_old * cams[0]).z > 2.0);
+        let line: Vec<Point3<f64>> = (0..4).map(|k| Point3::new(k as f64 * 0.3, 0.0, 0.0)).collect();
+        assert!(plane_world(&line, 0.007, &cams).is_err());
     }
 
     /// Cameras on the -z side of the L-frame: refused as mirrored.
