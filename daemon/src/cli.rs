@@ -98,6 +98,24 @@ enum MocapCmd {
         #[command(subcommand)]
         what: CalibrateCmd,
     },
+    /// Draw a motion file (C3D, BVH, ASF/AMC) or take as a stick figure: an animated GIF, or a PNG of one
+    /// frame or a strip of frames.
+    View {
+        /// The file or take folder.
+        input: PathBuf,
+        /// Output: .gif (animation) or .png (one frame, or a strip of up to 8).
+        #[arg(long, value_name = "OUT.gif|OUT.png")]
+        out: PathBuf,
+        /// Frame range A:B (from 0, B exclusive; either side may be left empty).
+        #[arg(long, value_name = "A:B")]
+        frames: Option<String>,
+        /// front, side, top, or the name of one of a take's cameras.
+        #[arg(long, default_value = "front")]
+        view: String,
+        /// The skeleton of an AMC file (default: the .asf beside it whose name starts the AMC's).
+        #[arg(long, value_name = "FILE.asf")]
+        asf: Option<PathBuf>,
+    },
     /// Show what a motion file (C3D, BVH, ASF, AMC, TRC) or a take folder holds.
     Inspect {
         /// The file or take folder.
@@ -448,6 +466,24 @@ pub fn mocap_main() -> ExitCode {
             Err(e) => fail("mocap", 1, e),
         },
         MocapCmd::Calibrate { what } => calibrate_main(what),
+        MocapCmd::View { input, out, frames, view, asf } => {
+            match crate::view::view(&input, &out, frames.as_deref(), &view, asf.as_deref()) {
+                Ok(s) => {
+                    println!(
+                        "drew {} frame(s) of {}..{} to {} ({}x{})",
+                        s.frames_drawn,
+                        s.range[0],
+                        s.range[1],
+                        out.display(),
+                        s.width,
+                        s.height
+                    );
+                    ExitCode::SUCCESS
+                }
+                Err(crate::view::ViewError::Usage(e)) => fail("mocap", EXIT_USAGE, e),
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
         MocapCmd::Inspect { file, json } => match crate::inspect::inspect(&file) {
             Ok(i) => {
                 if json {

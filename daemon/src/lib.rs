@@ -21,3 +21,4 @@ pub mod plot;
 pub mod run;
 pub mod stream;
 pub mod take;
+pub mod view;

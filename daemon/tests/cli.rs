@@ -377,3 +377,86 @@ fn calibrate_dlt_recovers_a_camera_and_names_bad_rows() {
     let line = one_error_line(&o);
     assert!(line.contains("line 8") && line.contains("abc"), "{line}");
 }
+
+/// `mocap view`: a BVH as an animated GIF (every 4th frame of a 120 Hz file, real-time delay, the figure
+/// in bone colour and moving), an AMC as a PNG strip of 8 frames, one C3D frame with every valid marker
+/// drawn; bad views, ranges and files are one-line errors.
+#[test]
+fn view_draws_gif_and_png_and_refuses_bad_options() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let view =
+        |args: &[&std::ffi::OsStr]| Command::new(env!("CARGO_BIN_EXE_mocap")).arg("view").args(args).output().unwrap();
+    let bvh = data.join("bvh/cmu_131_01.bvh");
+    let gif_path = dir.path().join("walk.gif");
+    let o = view(&[bvh.as_os_str(), "--out".as_ref(), gif_path.as_os_str()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let parsed = mocap_engine::formats::bvh::read_bvh(&std::fs::read_to_string(&bvh).unwrap()).unwrap();
+    let step = ((1.0 / parsed.frame_time_s) / 25.0).floor().max(1.0) as usize;
+    let mut opts = gif::DecodeOptions::new();
+    opts.set_color_output(gif::ColorOutput::Indexed);
+    let mut dec = opts.read_info(std::fs::File::open(&gif_path).unwrap()).unwrap();
+    let (mut frames, mut first, mut moved) = (0usize, None, false);
+    while let Some(f) = dec.read_next_frame().unwrap() {
+        frames += 1;
+        // Palette index 3 is the bone colour.
+        let bone_pixels = f.buffer.iter().filter(|&&i| i == 3).count();
+        assert!(bone_pixels > 100, "frame {frames}: {bone_pixels} bone pixels");
+        match &first {
+            None => first = Some(f.buffer.to_vec()),
+            Some(b) if *b != f.buffer.to_vec() => moved = true,
+            _ => {}
+        }
+        assert_eq!(f.delay, ((100.0 * step as f64 * parsed.frame_time_s).round() as u16).max(2));
+    }
+    assert_eq!(frames, parsed.frames.len().div_ceil(step));
+    assert!(moved, "the figure must move");
+
+    let amc = data.join("asf-amc/cmu_02_01.amc");
+    let png = dir.path().join("strip.png");
+    let o = view(&[amc.as_os_str(), "--frames".as_ref(), "0:200".as_ref(), "--out".as_ref(), png.as_os_str()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::load_from_memory(&std::fs::read(&png).unwrap()).unwrap().to_rgb8();
+    assert_eq!((img.width(), img.height()), (8 * 480, 360));
+    for k in 0..8 {
+        let bone = (0..480)
+            .flat_map(|x| (0..360).map(move |y| (k * 480 + x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0 == [40, 70, 160])
+            .count();
+        assert!(bone > 100, "panel {k}: {bone} bone pixels");
+    }
+
+    let c3d = data.join("c3d/sample01_Eb015pi.c3d");
+    let one = dir.path().join("one.png");
+    let o = view(&[
+        c3d.as_os_str(),
+        "--frames".as_ref(),
+        "10:11".as_ref(),
+        "--view".as_ref(),
+        "top".as_ref(),
+        "--out".as_ref(),
+        one.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::load_from_memory(&std::fs::read(&one).unwrap()).unwrap().to_rgb8();
+    let marker_px = img.pixels().filter(|p| p.0 == [200, 30, 30]).count();
+    let valid = mocap_engine::formats::c3d::read_c3d(&std::fs::read(&c3d).unwrap()).unwrap().frames[10]
+        .iter()
+        .flatten()
+        .count();
+    // 5 x 5 dots; overlapping dots in the top view share pixels, so between a few and all of 25 each.
+    assert!(marker_px >= 5 * valid && marker_px <= 25 * valid, "{marker_px} marker pixels for {valid} markers");
+
+    let out = dir.path().join("x.png");
+    let readme = data.join("README.md");
+    for (args, expect) in [
+        (vec![bvh.as_os_str(), "--view".as_ref(), "cam9".as_ref()], "not front, side, top"),
+        (vec![bvh.as_os_str(), "--frames".as_ref(), "9:3".as_ref()], "A must be below B"),
+        (vec![readme.as_os_str()], "cannot view"),
+    ] {
+        let mut a = args.clone();
+        a.extend(["--out".as_ref(), out.as_os_str()]);
+        let line = one_error_line(&view(&a));
+        assert!(line.contains(expect), "{line}");
+    }
+}
