@@ -86,7 +86,7 @@ enum MocapCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Convert a motion file by extension (c3d -> trc, c3d -> c3d).
+    /// Convert a motion file by extension (c3d -> trc, c3d -> csv, c3d -> c3d).
     Convert {
         /// Input file.
         input: PathBuf,

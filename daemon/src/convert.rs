@@ -1,10 +1,12 @@
-//! `mocap convert IN OUT`, by extension. Done so far: C3D to TRC (OpenSim) and C3D to C3D (any C3D the
-//! reader takes, rewritten as Intel float: the "DEC to Intel" case once the DEC reader lands). Other
-//! pairs say so plainly.
+//! `mocap convert IN OUT`, by extension. Done so far: C3D to TRC (OpenSim), C3D to CSV (wide: one row
+//! per frame, `<label>_x,_y,_z` per marker, in the file's units) and C3D to C3D (any C3D the reader
+//! takes, rewritten as Intel float: the "DEC to Intel" case once the DEC reader lands). Other pairs say
+//! so plainly.
 
 use std::path::Path;
 
 use mocap_engine::formats::c3d::{read_c3d, write_c3d, Processor};
+use mocap_engine::formats::csv::write_markers_csv;
 use mocap_engine::formats::trc::write_trc_named;
 
 /// Errors of `mocap convert`.
@@ -27,7 +29,7 @@ pub enum ConvertError {
         detail: String,
     },
     /// The pair of formats is not converted (yet).
-    #[error("converting .{from} to .{to} is not supported (supported: c3d -> trc, c3d -> c3d)")]
+    #[error("converting .{from} to .{to} is not supported (supported: c3d -> trc, c3d -> csv, c3d -> c3d)")]
     Unsupported {
         /// Input extension.
         from: String,
@@ -46,11 +48,11 @@ pub fn convert(input: &Path, output: &Path) -> Result<usize, ConvertError> {
     let read_err = |detail: String| ConvertError::Read { path: input.display().to_string(), detail };
     let write_err = |detail: String| ConvertError::Write { path: output.display().to_string(), detail };
     match (from.as_str(), to.as_str()) {
-        ("c3d", "trc") | ("c3d", "c3d") => {
+        ("c3d", "trc") | ("c3d", "csv") | ("c3d", "c3d") => {
             let bytes = std::fs::read(input).map_err(|e| read_err(e.to_string()))?;
             let mut file = read_c3d(&bytes).map_err(|e| read_err(e.to_string()))?;
             let mut out: Vec<u8> = Vec::new();
-            if to == "trc" {
+            if to == "trc" || to == "csv" {
                 let labels: Vec<String> = file.point_labels.iter().map(|l| l.trim().to_string()).collect();
                 let frames: Vec<Vec<Option<[f64; 3]>>> = file
                     .frames
@@ -62,16 +64,28 @@ pub fn convert(input: &Path, output: &Path) -> Result<usize, ConvertError> {
                     })
                     .collect();
                 let name = output.file_name().and_then(|n| n.to_str()).unwrap_or("out.trc");
-                write_trc_named(
-                    &mut out,
-                    name,
-                    f64::from(file.point_rate_hz),
-                    file.point_units.trim(),
-                    &labels,
-                    &frames,
-                    file.first_frame,
-                )
-                .map_err(|e| write_err(e.to_string()))?;
+                if to == "csv" {
+                    write_markers_csv(
+                        &mut out,
+                        &labels,
+                        file.point_units.trim(),
+                        f64::from(file.point_rate_hz),
+                        u64::from(file.first_frame),
+                        &frames,
+                    )
+                    .map_err(|e| write_err(e.to_string()))?;
+                } else {
+                    write_trc_named(
+                        &mut out,
+                        name,
+                        f64::from(file.point_rate_hz),
+                        file.point_units.trim(),
+                        &labels,
+                        &frames,
+                        file.first_frame,
+                    )
+                    .map_err(|e| write_err(e.to_string()))?;
+                }
             } else {
                 file.processor = Processor::Intel;
                 write_c3d(&mut out, &file).map_err(|e| write_err(e.to_string()))?;

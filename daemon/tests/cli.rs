@@ -175,6 +175,19 @@ fn convert_c3d_to_trc_and_c3d() {
             }
         }
     }
+    // C3D to wide CSV: one row per frame, the README's RFT1 of frame 1 in its three columns.
+    let csv = dir.path().join("walk.csv");
+    let out = Command::new(env!("CARGO_BIN_EXE_mocap")).arg("convert").arg(&src).arg(&csv).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2 + 450);
+    assert!(lines[0].contains("units: mm") && lines[0].contains("rate: 50 Hz"), "{}", lines[0]);
+    assert!(lines[1].starts_with("frame,time_s,RFT1_x,RFT1_y,RFT1_z,RFT2_x"), "{}", lines[1]);
+    let row: Vec<f64> = lines[2].split(',').take(5).map(|v| v.parse().unwrap()).collect();
+    for (got, want) in row[2..].iter().zip([248.58334, 226.83334, 37.416668]) {
+        assert!((got - want).abs() < 1e-4, "{row:?}");
+    }
     let out = Command::new(env!("CARGO_BIN_EXE_mocap"))
         .arg("convert")
         .arg(&src)

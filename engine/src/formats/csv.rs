@@ -1,4 +1,5 @@
-//! Trajectory CSV: one row per tracked point per frame.
+//! Trajectory CSV: one row per tracked point per frame ([`write_trajectories_csv`]); and the wide
+//! labelled-marker CSV ([`write_markers_csv`]): one row per frame, three columns per marker.
 //!
 //! Header: `frame,time_s,track,label,x_m,y_m,z_m,residual_px,camera_mask,cameras`. Floats are
 //! written with Rust's `Display` for `f64`, the shortest text that parses back to the same value
@@ -57,6 +58,46 @@ pub fn write_trajectories_csv<W: Write>(
         push_field(&mut line, &r.label);
         let [x, y, z] = r.xyz_m;
         let _ = writeln!(line, ",{x},{y},{z},{},{},{}", r.residual_px, r.camera_mask, r.cameras);
+        out.write_all(line.as_bytes())?;
+    }
+    out.flush()
+}
+
+/// Writes labelled markers wide, one row per frame: header `frame,time_s,<label>_x,<label>_y,<label>_z,...`
+/// (the coordinates in the input's units, which the caller names in `units` as a first comment line
+/// `# units: mm, rate: 100 Hz`), empty cells where a marker is missing. `first_frame` numbers the
+/// first row; time is `(frame - first_frame) / rate_hz`.
+pub fn write_markers_csv<W: Write>(
+    mut out: W,
+    labels: &[String],
+    units: &str,
+    rate_hz: f64,
+    first_frame: u64,
+    frames: &[Vec<Option<[f64; 3]>>],
+) -> std::io::Result<()> {
+    use std::fmt::Write as _;
+    writeln!(out, "# units: {units}, rate: {rate_hz} Hz")?;
+    let mut line = String::from("frame,time_s");
+    for l in labels {
+        for axis in ["x", "y", "z"] {
+            line.push(',');
+            push_field(&mut line, &format!("{l}_{axis}"));
+        }
+    }
+    writeln!(out, "{line}")?;
+    for (k, row) in frames.iter().enumerate() {
+        line.clear();
+        let t = if rate_hz > 0.0 { k as f64 / rate_hz } else { 0.0 };
+        let _ = write!(line, "{},{t}", first_frame + k as u64);
+        for m in 0..labels.len() {
+            match row.get(m).copied().flatten() {
+                Some([x, y, z]) => {
+                    let _ = write!(line, ",{x},{y},{z}");
+                }
+                None => line.push_str(",,,"),
+            }
+        }
+        line.push('\n');
         out.write_all(line.as_bytes())?;
     }
     out.flush()
@@ -187,5 +228,21 @@ mod tests {
         assert!(back[0].xyz_m[0].is_nan() && back[0].residual_px.is_nan());
         assert!(back[0].xyz_m[1].is_infinite() && back[0].xyz_m[1] > 0.0);
         assert!(back[0].xyz_m[2].is_infinite() && back[0].xyz_m[2] < 0.0);
+    }
+
+    /// Wide CSV: header names every marker's three columns, missing markers are empty cells, values
+    /// parse back exactly.
+    #[test]
+    fn markers_csv_is_wide_and_exact() {
+        let labels = vec!["LASI".to_string(), "R,KNE".to_string()];
+        let frames = vec![vec![Some([1.5, -2.25, 1e-3]), None], vec![None, Some([0.1, 0.2, 0.3])]];
+        let mut out = Vec::new();
+        write_markers_csv(&mut out, &labels, "mm", 100.0, 1, &frames).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "# units: mm, rate: 100 Hz");
+        assert_eq!(split(lines[1]), ["frame", "time_s", "LASI_x", "LASI_y", "LASI_z", "R,KNE_x", "R,KNE_y", "R,KNE_z"]);
+        assert_eq!(lines[2], "1,0,1.5,-2.25,0.001,,,");
+        assert_eq!(lines[3], "2,0.01,,,,0.1,0.2,0.3");
     }
 }
