@@ -1028,7 +1028,9 @@ pub struct RefineReport {
     pub observations: usize,
     /// Median reprojection error before (robust triangulation with the starting calibration), px.
     pub median_px_before: f64,
-    /// RMS before, px.
+    /// RMS before, px: over every observation, so dominated by gross outliers (on aniposelib's set,
+    /// points that project through the distortion polynomial far outside the image); see the
+    /// percentiles and `used_rms_px_after`.
     pub rms_px_before: f64,
     /// 90th percentile before, px.
     pub p90_px_before: f64,
@@ -1038,6 +1040,12 @@ pub struct RefineReport {
     pub rms_px_after: f64,
     /// 90th percentile after, px.
     pub p90_px_after: f64,
+    /// Observations the final pass kept (below its outlier threshold).
+    pub used_observations: usize,
+    /// RMS of the observations the final pass kept, after adjustment, px.
+    pub used_rms_px_after: f64,
+    /// Median of the observations the final pass kept, after adjustment, px.
+    pub used_median_px_after: f64,
     /// Iterations.
     pub iterations: usize,
     /// Wall time, s.
@@ -1088,6 +1096,9 @@ pub fn refine_calibration(
         median_px_after: res.after.median_px,
         rms_px_after: res.after.rms_px,
         p90_px_after: res.after.p90_px,
+        used_observations: res.bundle.after_used.count,
+        used_rms_px_after: res.bundle.after_used.rms_px,
+        used_median_px_after: res.bundle.after_used.median_px,
         iterations: res.bundle.iterations,
         elapsed_s: started.elapsed().as_secs_f64(),
     })

@@ -631,8 +631,8 @@ fn calibrate_main(what: CalibrateCmd) -> ExitCode {
                         println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
                     } else {
                         println!(
-                            "refined in {:.1} s: median {:.2} -> {:.2} px, 90th percentile {:.1} -> {:.1} px over {} observations; wrote {}",
-                            r.elapsed_s, r.median_px_before, r.median_px_after, r.p90_px_before, r.p90_px_after, r.observations, out.display()
+                            "refined in {:.1} s: median {:.2} -> {:.2} px, 90th percentile {:.1} -> {:.1} px over {} observations ({} kept by the last pass: RMS {:.2} px); wrote {}",
+                            r.elapsed_s, r.median_px_before, r.median_px_after, r.p90_px_before, r.p90_px_after, r.observations, r.used_observations, r.used_rms_px_after, out.display()
                         );
                     }
                     ExitCode::SUCCESS
