@@ -98,6 +98,27 @@ enum MocapCmd {
         #[command(subcommand)]
         what: CalibrateCmd,
     },
+    /// Find marker blobs in images (PNG, JPEG, PGM; 8 or 16 bit).
+    Detect {
+        /// The images.
+        #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+        images: Vec<PathBuf>,
+        /// Pixels above this level are foreground (in the image's own levels; default 64).
+        #[arg(long, value_name = "T")]
+        threshold: Option<u16>,
+        /// Smallest blob, pixels (default 4).
+        #[arg(long, value_name = "A")]
+        min_area: Option<u32>,
+        /// Largest blob, pixels (default 10000).
+        #[arg(long, value_name = "A")]
+        max_area: Option<u32>,
+        /// Do not split blobs that show two markers.
+        #[arg(long)]
+        no_split: bool,
+        /// One JSON object per image per line: {"image", "blobs": [{"x", "y", "area", "peak", "roundness"}]}.
+        #[arg(long)]
+        json: bool,
+    },
     /// Draw a motion file (C3D, BVH, ASF/AMC) or take as a stick figure: an animated GIF, or a PNG of one
     /// frame or a strip of frames.
     View {
@@ -466,6 +487,34 @@ pub fn mocap_main() -> ExitCode {
             Err(e) => fail("mocap", 1, e),
         },
         MocapCmd::Calibrate { what } => calibrate_main(what),
+        MocapCmd::Detect { images, threshold, min_area, max_area, no_split, json } => {
+            match crate::detect::detect_images(&images, threshold, min_area, max_area, no_split) {
+                Ok(all) => {
+                    use std::io::Write;
+                    let mut out = std::io::stdout().lock();
+                    // A reader that stops early (`| head`) ends the output quietly.
+                    let _ = (|| -> std::io::Result<()> {
+                        for im in &all {
+                            if json {
+                                writeln!(out, "{}", serde_json::to_string(im).unwrap_or_default())?;
+                            } else {
+                                writeln!(out, "{}: {} blobs", im.image, im.blobs.len())?;
+                                for b in &im.blobs {
+                                    writeln!(
+                                        out,
+                                        "  x {:9.3}  y {:9.3}  area {:6}  peak {:5}  roundness {:.3}",
+                                        b.x, b.y, b.area, b.peak, b.roundness
+                                    )?;
+                                }
+                            }
+                        }
+                        out.flush()
+                    })();
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
         MocapCmd::View { input, out, frames, view, asf } => {
             match crate::view::view(&input, &out, frames.as_deref(), &view, asf.as_deref()) {
                 Ok(s) => {

@@ -13,6 +13,7 @@ pub mod cli;
 pub mod config;
 pub mod convert;
 pub mod core;
+pub mod detect;
 pub mod evaluate;
 pub mod export;
 pub mod inspect;

@@ -473,3 +473,68 @@ fn view_draws_gif_and_png_and_refuses_bad_options() {
         assert!(line.contains(expect), "{line}");
     }
 }
+
+/// `mocap detect`: OpenCV's blob sample with an area filter only (threshold 50, 25 px and up) gives the
+/// 17 blobs of shared/data's README, as JSON lines with the contract keys; a 16-bit PGM marker written
+/// here is found at its true sub-pixel centre (0.05 px: the detector's tested bound for bright markers);
+/// a file that is not an image is one line naming it.
+#[test]
+fn detect_finds_blobs_in_8_and_16_bit_images() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let img = data.join("calib/opencv_samples_data/detect_blob.png");
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap"))
+        .args([
+            "detect",
+            "--threshold",
+            "50",
+            "--min-area",
+            "25",
+            "--max-area",
+            "1000000",
+            "--no-split",
+            "--json",
+            "--images",
+        ])
+        .arg(&img)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    let v: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert!(v["image"].as_str().unwrap().ends_with("detect_blob.png"));
+    let blobs = v["blobs"].as_array().unwrap();
+    assert_eq!(blobs.len(), 17);
+    for key in ["x", "y", "area", "peak", "roundness"] {
+        assert!(blobs[0].get(key).is_some(), "blob lacks {key}");
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h, cx, cy, sigma) = (64usize, 48usize, 30.3, 20.7, 2.0);
+    let mut pgm = format!("P5\n{w} {h}\n65535\n").into_bytes();
+    for y in 0..h {
+        for x in 0..w {
+            let r2 = (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2);
+            let v = (1000.0 + 60000.0 * (-r2 / (2.0 * sigma * sigma)).exp()) as u16;
+            pgm.extend_from_slice(&v.to_be_bytes());
+        }
+    }
+    let path = dir.path().join("marker.pgm");
+    std::fs::write(&path, pgm).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap"))
+        .args(["detect", "--threshold", "2000", "--json", "--images"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let b = &v["blobs"].as_array().unwrap()[..];
+    assert_eq!(b.len(), 1, "{v}");
+    let (x, y) = (b[0]["x"].as_f64().unwrap(), b[0]["y"].as_f64().unwrap());
+    assert!((x - cx).abs() < 0.05 && (y - cy).abs() < 0.05, "({x}, {y})");
+    assert!(b[0]["peak"].as_u64().unwrap() > 50_000, "16-bit levels are kept");
+
+    let bad = dir.path().join("notes.png");
+    std::fs::write(&bad, "not pixels").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_mocap")).args(["detect", "--images"]).arg(&bad).output().unwrap();
+    assert!(one_error_line(&o).contains("not an image"));
+}

@@ -3,13 +3,15 @@
 //!
 //! - [`calib`]: DLT, checkerboard (Zhang), wand bundle adjustment, floor, calibration file formats.
 //! - [`camera`]: pinhole x Brown-Conrady cameras, typed poses, stage calibration files.
+//! - [`detect`]: 2D marker blobs in greyscale images (background, mask, threshold, components, centroids).
 //! - [`reconstruct`]: correspondence of unlabelled 2D points across cameras, triangulation.
 //! - [`track`]: frame-to-frame tracking that gives each 3D point a persistent id.
 //! - [`formats`]: C3D and CSV writers (and readers).
-//! - [`image`]: 8-bit greyscale images decoded from PNG, JPEG and PGM bytes.
+//! - [`image`]: greyscale images (8-bit, and 16-bit at full depth) decoded from PNG, JPEG and PGM bytes.
 
 pub mod calib;
 pub mod camera;
+pub mod detect;
 pub mod formats;
 pub mod image;
 pub mod reconstruct;
