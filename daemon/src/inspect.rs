@@ -1,4 +1,5 @@
-//! `mocap inspect FILE [--json]`: what a motion file (C3D, BVH, ASF, AMC, TRC) or a take holds. The JSON keys are a contract: `format`,
+//! `mocap inspect FILE [--json]`: what a motion file (C3D, BVH, ASF, AMC, TRC), a calibration file
+//! (mocapd or aniposelib TOML, OpenCV YAML/XML: `format` "calibration", with `cameras`) or a take holds. The JSON keys are a contract: `format`,
 //! `frames`, `rate_hz`, `points`, `labels`, `units`, `analog_channels`, `analog_rate_hz`, `events`,
 //! `joints` (skeleton formats), `processor` (C3D). Keys that do not apply to a format are null.
 
@@ -32,6 +33,27 @@ pub struct Inspection {
     pub joints: Option<Vec<String>>,
     /// C3D processor type: `intel`, `dec`, `mips`.
     pub processor: Option<String>,
+    /// Calibration files (`format` "calibration"): the file's own format (`mocapd`, `anipose`,
+    /// `opencv-yaml`, `opencv-xml`).
+    pub calibration_format: Option<String>,
+    /// Calibration files: every camera.
+    pub cameras: Option<Vec<CameraInfo>>,
+}
+
+/// One camera of a calibration file.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CameraInfo {
+    /// Name.
+    pub name: String,
+    /// Sensor size, px.
+    pub width: u32,
+    /// Sensor height, px.
+    pub height: u32,
+    /// The lens (`fx`, `fy`, `cx`, `cy`, `dist`).
+    #[serde(flatten)]
+    pub lens: crate::calibrate::LensFigures,
+    /// Camera centre in the world, m.
+    pub centre_m: [f64; 3],
 }
 
 /// Errors of `mocap inspect`.
@@ -54,7 +76,9 @@ pub enum InspectError {
         detail: String,
     },
     /// The extension names no format mocapd reads.
-    #[error("{0}: unknown format (expected .c3d, .bvh, .asf, .amc, .trc, or a take folder)")]
+    #[error(
+        "{0}: unknown format (expected .c3d, .bvh, .asf, .amc, .trc, a calibration .toml/.yml/.xml, or a take folder)"
+    )]
     Unknown(String),
 }
 
@@ -103,6 +127,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
                     }
                     .into(),
                 ),
+                ..Inspection::default()
             })
         }
         "bvh" | "asf" | "amc" | "trc" => {
@@ -160,6 +185,38 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
                 }
             }
         }
+        "toml" | "yml" | "yaml" | "xml" => {
+            use crate::calibrate::{read_calibration, CalFormat};
+            let format = CalFormat::detect(path, Some(&String::from_utf8_lossy(&bytes)));
+            let cal = read_calibration(path, format).map_err(|e| parse(e.to_string()))?;
+            let cameras: Vec<CameraInfo> = cal
+                .cameras
+                .iter()
+                .map(|c| {
+                    let centre = c.center();
+                    CameraInfo {
+                        name: c.name.clone(),
+                        width: c.width,
+                        height: c.height,
+                        lens: crate::calibrate::LensFigures::of(&c.intrinsics, &c.distortion),
+                        centre_m: [centre.x, centre.y, centre.z],
+                    }
+                })
+                .collect();
+            let format_name = match format {
+                Some(CalFormat::Anipose) => "anipose",
+                Some(CalFormat::OpencvYaml) => "opencv-yaml",
+                Some(CalFormat::OpencvXml) => "opencv-xml",
+                _ => "mocapd",
+            };
+            Ok(Inspection {
+                format: "calibration".into(),
+                units: Some("m".into()),
+                calibration_format: Some(format_name.into()),
+                cameras: Some(cameras),
+                ..Inspection::default()
+            })
+        }
         _ => Err(InspectError::Unknown(name)),
     }
 }
@@ -185,6 +242,25 @@ pub fn describe(i: &Inspection) -> String {
     }
     if let Some(p) = &i.processor {
         s += &format!("processor: {p}\n");
+    }
+    if let Some(cams) = &i.cameras {
+        s += &format!("calibration: {} ({} cameras)\n", opt(i.calibration_format.clone()), cams.len());
+        for c in cams {
+            s += &format!(
+                "  {:<8} {}x{}  fx {:.2} fy {:.2} cx {:.2} cy {:.2}  k1 {:.4}  centre ({:.3}, {:.3}, {:.3}) m\n",
+                c.name,
+                c.width,
+                c.height,
+                c.lens.fx,
+                c.lens.fy,
+                c.lens.cx,
+                c.lens.cy,
+                c.lens.dist[0],
+                c.centre_m[0],
+                c.centre_m[1],
+                c.centre_m[2]
+            );
+        }
     }
     s
 }

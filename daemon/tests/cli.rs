@@ -538,3 +538,25 @@ fn detect_finds_blobs_in_8_and_16_bit_images() {
     let o = Command::new(env!("CARGO_BIN_EXE_mocap")).args(["detect", "--images"]).arg(&bad).output().unwrap();
     assert!(one_error_line(&o).contains("not an image"));
 }
+
+/// `mocap inspect --json` on calibration files: OpenCV's left camera and aniposelib's 12-camera rig.
+#[test]
+fn inspect_calibration_files() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let inspect = |p: std::path::PathBuf| {
+        let o = Command::new(env!("CARGO_BIN_EXE_mocap")).arg("inspect").arg(&p).arg("--json").output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let v = inspect(data.join("calib/opencv_samples_data/left_intrinsics.yml"));
+    assert_eq!(v["format"], "calibration");
+    assert_eq!(v["calibration_format"], "opencv-yaml");
+    let cam = &v["cameras"][0];
+    assert!((cam["fx"].as_f64().unwrap() - 535.915_734).abs() < 1e-6, "{cam}");
+    assert_eq!((cam["width"].as_u64(), cam["height"].as_u64()), (Some(640), Some(480)));
+    assert!(v.get("frames").is_some(), "the contract keys stay, as null");
+    let v = inspect(data.join("calib/aniposelib_mouse-outdoor_12cam/calibration_right_4_10_2026_adjusted.toml"));
+    assert_eq!(v["calibration_format"], "anipose");
+    assert_eq!(v["cameras"].as_array().unwrap().len(), 12);
+    assert_eq!(v["cameras"][0]["name"], "10");
+}
