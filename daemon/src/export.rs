@@ -90,6 +90,7 @@ pub fn take_to_c3d(take: &TakeContents) -> Result<C3dFile, ExportError> {
         analog: Vec::new(),
         processor: Processor::Intel,
         software: format!("mocapd {}", env!("CARGO_PKG_VERSION")),
+        events: Vec::new(),
     })
 }
 

@@ -117,7 +117,16 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
                 units: Some(f.point_units.trim().to_string()),
                 analog_channels: Some(f.analog_labels.len() as u64),
                 analog_rate_hz: Some(f64::from(f.analog_rate_hz)),
-                events: Some(Vec::new()),
+                events: Some(
+                    f.events
+                        .iter()
+                        .map(|e| {
+                            let name: Vec<&str> =
+                                [e.context.as_str(), e.label.as_str()].into_iter().filter(|s| !s.is_empty()).collect();
+                            format!("{} @ {:.3} s", name.join(" "), e.time_s)
+                        })
+                        .collect(),
+                ),
                 joints: None,
                 processor: Some(
                     match f.processor {

@@ -93,6 +93,7 @@ fn synthetic() -> C3dFile {
         analog: (0..300).map(|f| (0..4).map(|i| (f * 4 + i) as f32 * 0.25 - 12.0).collect()).collect(),
         processor: Processor::Intel,
         software: format!("mocapd {}", env!("CARGO_PKG_VERSION")),
+        events: Vec::new(),
     }
 }
 

@@ -159,6 +159,21 @@ pub struct C3dFile {
     pub processor: Processor,
     /// `MANUFACTURER:SOFTWARE`, e.g. `"mocapd 0.1.0"`.
     pub software: String,
+    /// Events of the `EVENT` parameter group (`USED`, `LABELS`, `CONTEXTS`, `TIMES` as minutes and
+    /// seconds), in file order. Read tolerantly: a malformed `EVENT` group gives no events rather than
+    /// losing the file. Not written yet.
+    pub events: Vec<C3dEvent>,
+}
+
+/// One event of a C3D file (`EVENT` parameter group).
+#[derive(Debug, Clone, PartialEq)]
+pub struct C3dEvent {
+    /// `EVENT:LABELS`, e.g. `"Foot Strike"`.
+    pub label: String,
+    /// `EVENT:CONTEXTS`, e.g. `"Left"` (empty when absent).
+    pub context: String,
+    /// `EVENT:TIMES`: minutes * 60 + seconds, from the start of the capture.
+    pub time_s: f64,
 }
 
 impl Default for C3dFile {
@@ -176,6 +191,7 @@ impl Default for C3dFile {
             analog: Vec::new(),
             processor: Processor::Intel,
             software: String::new(),
+            events: Vec::new(),
         }
     }
 }
@@ -1134,6 +1150,7 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         }
     }
 
+    let events = read_events(&params).unwrap_or_default();
     Ok(C3dFile {
         point_labels,
         point_descriptions,
@@ -1146,7 +1163,25 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         analog,
         processor: Processor::Intel,
         software,
+        events,
     })
+}
+
+/// The `EVENT` group's events; `None` when it is absent or malformed.
+fn read_events(params: &Params<'_>) -> Option<Vec<C3dEvent>> {
+    let used = params.get("EVENT", "USED")?.first_unsigned().ok()?? as usize;
+    let labels = params.series("EVENT", "LABELS", used, |f| f.strings()).ok()?;
+    let contexts = params.series("EVENT", "CONTEXTS", used, |f| f.strings()).unwrap_or_default();
+    let times = params.get("EVENT", "TIMES")?.numbers().ok()?;
+    Some(
+        (0..used.min(labels.len()).min(times.len() / 2))
+            .map(|i| C3dEvent {
+                label: labels[i].trim().to_string(),
+                context: contexts.get(i).map(|c| c.trim().to_string()).unwrap_or_default(),
+                time_s: times[2 * i] * 60.0 + times[2 * i + 1],
+            })
+            .collect(),
+    )
 }
 
 #[cfg(test)]
@@ -1196,6 +1231,7 @@ mod tests {
             analog: (0..n_frames).map(|_| (0..4 * channels).map(|_| (rng.unit() - 0.5) * 10.0).collect()).collect(),
             processor: Processor::Intel,
             software: "mocapd test".into(),
+            events: Vec::new(),
         }
     }
 
@@ -1702,5 +1738,24 @@ mod tests {
         if let Some(real) = reference("sample01_Eb015pi.c3d") {
             fuzz(&real, &mut rng, 1000, 11 * BLOCK);
         }
+    }
+
+    /// `EVENT` parameters, against ezc3d 1.7.2's reading of the same files: the Vicon gait file has 18
+    /// events, the first "Foot Strike" in context "Left" at 0 min 2.7320001 s (float32); the Motion
+    /// Analysis jump keeps its names in CONTEXTS with empty LABELS ("Start" at 0.0166667 s).
+    #[test]
+    fn formats_c3d_reads_parameter_events() {
+        let Some(dir) = crate::formats::require_reference_data() else { return };
+        let f = read_c3d(&std::fs::read(dir.join("c3d/sample00_Vicon_pyCGM2_CGM24_Walking01.c3d")).unwrap()).unwrap();
+        assert_eq!(f.events.len(), 18);
+        assert_eq!((f.events[0].label.as_str(), f.events[0].context.as_str()), ("Foot Strike", "Left"));
+        assert!((f.events[0].time_s - 2.732_000_112_533_569_3).abs() < 1e-12, "{:?}", f.events[0]);
+        assert_eq!((f.events[2].label.as_str(), f.events[2].context.as_str()), ("Foot Strike", "Right"));
+        let j = read_c3d(&std::fs::read(dir.join("c3d/sample00_MotionAnalysis_Sample_Jump2.c3d")).unwrap()).unwrap();
+        assert_eq!(j.events.len(), 4);
+        assert_eq!((j.events[0].label.as_str(), j.events[0].context.as_str()), ("", "Start"));
+        assert!((j.events[0].time_s - 0.016_666_667_535_901_07).abs() < 1e-12);
+        let none = read_c3d(&std::fs::read(dir.join("c3d/sample01_Eb015pi.c3d")).unwrap()).unwrap();
+        assert!(none.events.is_empty());
     }
 }
