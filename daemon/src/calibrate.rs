@@ -14,11 +14,13 @@ use std::time::Instant;
 use mocap_drivers::Payload;
 use mocap_engine::calib::bundle::{geometric_thresholds, BundleOptions, BundleProgress, CameraFlags, RobustLoss};
 use mocap_engine::calib::floor::{self, LFrame, LFrameFit, Warning};
-use mocap_engine::calib::wand::{identify_wand, solve_wand, triangulate_wand, WandFrame, WandOptions};
+use mocap_engine::calib::wand::{
+    frames_per_camera, identify_wand, solve_wand, triangulate_wand, WandFrame, WandOptions,
+};
 use mocap_engine::camera::calibration::Calibration;
 use mocap_engine::camera::{CameraFromWorld, CameraModel, Distortion, Intrinsics};
 use mocap_engine::reconstruct::{ReconstructionParams, Reconstructor};
-use nalgebra::{Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point2, Point3, Vector3};
 use serde::Serialize;
 
 use crate::plot::{self, Canvas};
@@ -457,17 +459,11 @@ fn guessed_world(cameras: &[CameraModel], points: &[Point3<f64>]) -> Isometry3<f
         .map(|c| c.camera_from_world.0.rotation.inverse() * Vector3::new(0.0, -1.0, 0.0))
         .fold(Vector3::zeros(), |a, u| a + u);
     let z = if up.norm() > 1e-9 { up.normalize() } else { Vector3::z() };
-    let x0 = if z.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
-    let x = (x0 - z * z.dot(&x0)).normalize();
-    let y = z.cross(&x);
-    let rot =
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
     let n = points.len().max(1) as f64;
     let c = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
     let low = points.iter().map(|p| p.coords.dot(&z)).fold(f64::INFINITY, f64::min);
     let low = if low.is_finite() { low } else { 0.0 };
-    let origin = c - z * (c.dot(&z) - low);
-    Isometry3::from_parts(Translation3::from(origin), rot).inverse()
+    floor::world_from_up(&z, &Point3::from(c - z * (c.dot(&z) - low)))
 }
 
 const GRID: (usize, usize) = (16, 12);
@@ -478,14 +474,7 @@ fn camera_reports(
     sol: &mocap_engine::calib::wand::WandSolution,
     frames: &[WandFrame],
 ) -> Vec<CameraReport> {
-    let mut wand_frames = vec![0usize; cameras.len()];
-    for f in frames {
-        for (c, v) in f.views.iter().enumerate() {
-            if v.is_some() && c < cameras.len() {
-                wand_frames[c] += 1;
-            }
-        }
-    }
+    let wand_frames = frames_per_camera(frames, cameras.len());
     let mut world_sq = vec![(0.0f64, 0usize); cameras.len()];
     let mut cells = vec![vec![0.0f64; GRID.0 * GRID.1]; cameras.len()];
     for (o, used) in sol.observations.iter().zip(&sol.bundle.used) {
@@ -663,6 +652,13 @@ pub fn calibration_text(cal: &Calibration, format: CalFormat) -> Result<String, 
     }
 }
 
+/// Write `cal` to `out` in the format its extension names (`.yml`/`.yaml`, `.xml`: OpenCV; otherwise
+/// mocapd's TOML).
+pub fn write_calibration(out: &Path, cal: &Calibration) -> Result<(), CalibrateError> {
+    let format = CalFormat::detect(out, None).unwrap_or(CalFormat::Mocapd);
+    write_file(out, calibration_text(cal, format)?.as_bytes())
+}
+
 /// `mocap calibrate convert`: read `input`, write `output`; returns the number of cameras.
 pub fn convert_calibration(
     input: &Path,
@@ -810,7 +806,6 @@ pub fn calibrate_board(
     corners: Option<&Path>,
     say: &mut dyn FnMut(&str),
 ) -> Result<BoardReport, CalibrateError> {
-    use mocap_engine::calib::zhang::{calibrate_board as solve, ZhangOptions};
     let started = Instant::now();
     if images.is_empty() {
         return Err(CalibrateError::Input("no --images given".into()));
@@ -831,8 +826,39 @@ pub fn calibrate_board(
             .collect();
         write_file(path, serde_json::to_string(&found).unwrap_or_default().as_bytes())?;
     }
+    let (cal, report) = solve_board(images, &views, pattern, square_m, fix_aspect_ratio, started)?;
+    write_calibration(out, &Calibration { cameras: vec![board_camera("cam0", &cal, Isometry3::identity())] })?;
+    Ok(report)
+}
+
+/// The camera of a board calibration at `camera_from_world`.
+fn board_camera(
+    name: &str,
+    cal: &mocap_engine::calib::zhang::BoardCalibration,
+    camera_from_world: Isometry3<f64>,
+) -> CameraModel {
+    CameraModel {
+        name: name.into(),
+        width: cal.image_size.0,
+        height: cal.image_size.1,
+        intrinsics: cal.intrinsics,
+        distortion: cal.distortion,
+        camera_from_world: CameraFromWorld(camera_from_world),
+    }
+}
+
+/// Calibrate one camera from its detected `views` (of `images`, in order) and build the report.
+fn solve_board(
+    images: &[PathBuf],
+    views: &[mocap_engine::calib::zhang::BoardView],
+    pattern: (usize, usize),
+    square_m: f64,
+    fix_aspect_ratio: bool,
+    started: Instant,
+) -> Result<(mocap_engine::calib::zhang::BoardCalibration, BoardReport), CalibrateError> {
+    use mocap_engine::calib::zhang::{calibrate_board as solve, ZhangOptions};
     let opts = ZhangOptions { fix_aspect_ratio, ..ZhangOptions::default() };
-    let cal = solve(&views, pattern, square_m, &opts).map_err(|e| CalibrateError::Input(e.to_string()))?;
+    let cal = solve(views, pattern, square_m, &opts).map_err(|e| CalibrateError::Input(e.to_string()))?;
     let name = |i: usize| images.get(i).map(|p| p.display().to_string()).unwrap_or_default();
     let mut per_view = Vec::new();
     let mut all: Vec<BoardViewReport> = (0..images.len())
@@ -852,26 +878,17 @@ pub fn calibrate_board(
             v.reason = Some(r.to_string());
         }
     }
-    let (k, d) = (cal.intrinsics, cal.distortion);
-    let camera = CameraModel {
-        name: "cam0".into(),
-        width: cal.image_size.0,
-        height: cal.image_size.1,
-        intrinsics: k,
-        distortion: d,
-        camera_from_world: CameraFromWorld(Isometry3::identity()),
-    };
-    write_file(out, Calibration { cameras: vec![camera] }.to_toml().as_bytes())?;
-    Ok(BoardReport {
+    let report = BoardReport {
         rms_px: cal.rms_px,
-        lens: LensFigures::of(&k, &d),
+        lens: LensFigures::of(&cal.intrinsics, &cal.distortion),
         image_size: [cal.image_size.0, cal.image_size.1],
         views_used: cal.views_used.len(),
         views_rejected: rejected,
         per_view_rms_px: per_view,
         views: all,
         elapsed_s: started.elapsed().as_secs_f64(),
-    })
+    };
+    Ok((cal, report))
 }
 
 /// A per-view RMS bar chart of a board calibration.
@@ -933,26 +950,17 @@ pub fn calibrate_stereo(
             right.len()
         )));
     }
-    let tmp = out.with_extension("left.tmp");
-    let l = calibrate_board(left, pattern, square_m, subpix_half_window, false, &tmp, None, say)?;
-    let r = calibrate_board(right, pattern, square_m, subpix_half_window, false, &tmp, None, say)?;
-    let _ = std::fs::remove_file(&tmp);
+    let started = Instant::now();
     let opts = board_options(subpix_half_window);
-    let lv = board_views(left, pattern, &opts, &mut |_| {})?;
-    let rv = board_views(right, pattern, &opts, &mut |_| {})?;
-    let (ll, rl) = (l.lens.lens(), r.lens.lens());
-    let st = solve(&ll, &rl, &lv, &rv, pattern, square_m).map_err(|e| CalibrateError::Input(e.to_string()))?;
-    let cam =
-        |name: &str, b: &BoardReport, lens: &mocap_engine::calib::zhang::Lens, pose: Isometry3<f64>| CameraModel {
-            name: name.into(),
-            width: b.image_size[0],
-            height: b.image_size[1],
-            intrinsics: lens.intrinsics,
-            distortion: lens.distortion,
-            camera_from_world: CameraFromWorld(pose),
-        };
-    let cameras = vec![cam("left", &l, &ll, Isometry3::identity()), cam("right", &r, &rl, st.right_from_left)];
-    write_file(out, Calibration { cameras }.to_toml().as_bytes())?;
+    let lv = board_views(left, pattern, &opts, say)?;
+    let rv = board_views(right, pattern, &opts, say)?;
+    let (lcal, l) = solve_board(left, &lv, pattern, square_m, false, started)?;
+    let (rcal, r) = solve_board(right, &rv, pattern, square_m, false, started)?;
+    let st = solve(&lcal.lens(), &rcal.lens(), &lv, &rv, pattern, square_m)
+        .map_err(|e| CalibrateError::Input(e.to_string()))?;
+    let cameras =
+        vec![board_camera("left", &lcal, Isometry3::identity()), board_camera("right", &rcal, st.right_from_left)];
+    write_calibration(out, &Calibration { cameras })?;
     let rv = st.right_from_left.rotation.scaled_axis();
     let t = st.right_from_left.translation.vector;
     Ok(StereoReport {
@@ -1007,7 +1015,7 @@ pub fn calibrate_dlt(
         .map_err(|e| CalibrateError::Input(format!("{}: {e}", points.display())))?;
     let c = &res.camera;
     let (k, d, centre) = (c.intrinsics, c.distortion, c.center());
-    write_file(out, Calibration { cameras: vec![c.clone()] }.to_toml().as_bytes())?;
+    write_calibration(out, &Calibration { cameras: vec![c.clone()] })?;
     Ok(DltReport {
         rms_px: res.rms_px,
         linear_rms_px: res.linear.rms_px,
@@ -1084,9 +1092,7 @@ pub fn refine_calibration(
     };
     let res = bundle::refine_from_observations(&cal.cameras, &obs, &bundle::RefineOptions::default(), &mut progress)
         .map_err(|e| CalibrateError::Input(e.to_string()))?;
-    let format = CalFormat::detect(out, None).unwrap_or(CalFormat::Mocapd);
-    let text = calibration_text(&Calibration { cameras: res.bundle.cameras.clone() }, format)?;
-    write_file(out, text.as_bytes())?;
+    write_calibration(out, &Calibration { cameras: res.bundle.cameras.clone() })?;
     Ok(RefineReport {
         points_triangulated: res.points_triangulated,
         observations: res.before.count,

@@ -196,7 +196,7 @@ enum CalibrateCmd {
         /// Square size, metres.
         #[arg(long, value_name = "METRES")]
         square: f64,
-        /// Output calibration (two cameras, left at the origin).
+        /// Output calibration (two cameras, left at the origin; mocapd TOML, or OpenCV for .yml / .xml).
         #[arg(long, value_name = "STEREO.toml")]
         out: PathBuf,
         /// Write the report here as JSON.
@@ -211,7 +211,7 @@ enum CalibrateCmd {
         /// The points CSV.
         #[arg(long, value_name = "FILE.csv")]
         points: PathBuf,
-        /// Output calibration.
+        /// Output calibration (mocapd TOML, or OpenCV for .yml / .xml).
         #[arg(long, value_name = "CAMERA.toml")]
         out: PathBuf,
         /// Sensor size WIDTHxHEIGHT (default: the points' extent).

@@ -126,16 +126,29 @@ pub fn lframe_world(
     }
     let y_dir = z_dir.cross(&x_dir);
     let origin = o - z_dir * frame.marker_height_m;
-    // old_from_new: columns are the new axes in the old frame.
-    let r = Matrix3::from_columns(&[x_dir, y_dir, z_dir]);
-    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let old_from_new = Isometry3::from_parts(Translation3::from(origin.coords), rot);
+    let new_from_old = world_from_axes([x_dir, y_dir, z_dir], &origin);
     let centroid = markers.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / 4.0;
     let plane_rms_m = (markers.iter().map(|p| (p.coords - centroid).dot(&z_dir).powi(2)).sum::<f64>() / 4.0).sqrt();
     let arm_angle_deg = (x2 - o).angle(&y_raw).to_degrees();
     let fit =
         LFrameFit { plane_rms_m, arm_angle_deg, scale_ratio: (x2 - o).norm() / frame.x_arm_m[1], markers: *markers };
-    Ok((old_from_new.inverse(), fit))
+    Ok((new_from_old, fit))
+}
+
+/// `new_from_old` for a world whose axes, given in the old frame, are `axes` (orthonormal, right-handed)
+/// and whose origin is `origin` (old frame).
+fn world_from_axes(axes: [Vector3<f64>; 3], origin: &Point3<f64>) -> Isometry3<f64> {
+    // old_from_new: columns are the new axes in the old frame.
+    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&axes)));
+    Isometry3::from_parts(Translation3::from(origin.coords), rot).inverse()
+}
+
+/// `new_from_old` for a world with +z along `up` (unit, old frame), the origin at `origin` (old frame)
+/// and +x the old x axis projected onto the floor (the old y axis when `up` is within 26 degrees of x).
+pub fn world_from_up(up: &Vector3<f64>, origin: &Point3<f64>) -> Isometry3<f64> {
+    let x0 = if up.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let x = (x0 - up * up.dot(&x0)).normalize();
+    world_from_axes([x, up.cross(&x), *up], origin)
 }
 
 /// How a floor plane was fitted to markers lying on the floor.
@@ -182,15 +195,8 @@ pub fn plane_world(
     if (mean_cam - c).dot(&z) < 0.0 {
         z = -z;
     }
-    let x0 = if z.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
-    let x = (x0 - z * z.dot(&x0)).normalize();
-    let y = z.cross(&x);
-    let rot =
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
-    let origin = c - z * marker_height_m;
-    let old_from_new = Isometry3::from_parts(Translation3::from(origin), rot);
     let fit = PlaneFit { markers: markers.len(), plane_rms_m: (smallest.max(0.0) / n).sqrt() };
-    Ok((old_from_new.inverse(), fit))
+    Ok((world_from_up(&z, &Point3::from(c - z * marker_height_m)), fit))
 }
 
 /// Move cameras into a new world: `camera_from_new = camera_from_old * old_from_new`.
