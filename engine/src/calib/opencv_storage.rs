@@ -311,30 +311,49 @@ pub fn read_yaml(text: &str) -> Result<Storage, StorageError> {
     Ok(Storage { entries })
 }
 
+/// Where a scan is inside a quoted string: `"..."` with `\\` escapes, or `'...'` without.
+#[derive(Default)]
+struct Quotes {
+    quote: Option<char>,
+    escape: bool,
+}
+
+impl Quotes {
+    /// Feed `c` if the scan is inside quotes (true: `c` belongs to the string, closing it maybe);
+    /// false when outside, for the caller to look at.
+    fn inside(&mut self, c: char) -> bool {
+        let Some(q) = self.quote else { return false };
+        if self.escape {
+            self.escape = false;
+        } else if c == '\\' && q == '"' {
+            self.escape = true;
+        } else if c == q {
+            self.quote = None;
+        }
+        true
+    }
+
+    /// Open a string if `c` is a quote character.
+    fn open(&mut self, c: char) -> bool {
+        let quote = c == '"' || c == '\'';
+        if quote {
+            self.quote = Some(c);
+        }
+        quote
+    }
+}
+
 /// The line without a `#` comment (a `#` at the start or after a blank, outside quotes).
 fn strip_comment(line: &str) -> &str {
     let bytes = line.as_bytes();
-    let mut quote: Option<u8> = None;
-    let mut i = 0;
-    while i < bytes.len() {
-        let b = bytes[i];
-        match quote {
-            Some(q) => {
-                if b == b'\\' && q == b'"' {
-                    i += 1;
-                } else if b == q {
-                    quote = None;
-                }
-            }
-            None => {
-                if b == b'"' || b == b'\'' {
-                    quote = Some(b);
-                } else if b == b'#' && (i == 0 || bytes[i - 1] == b' ' || bytes[i - 1] == b'\t') {
-                    return &line[..i];
-                }
-            }
+    let mut quotes = Quotes::default();
+    for (i, c) in line.char_indices() {
+        if quotes.inside(c) || quotes.open(c) {
+            continue;
         }
-        i += 1;
+        if c == '#' && (i == 0 || bytes[i - 1] == b' ' || bytes[i - 1] == b'\t') {
+            return &line[..i];
+        }
     }
     line
 }
@@ -343,32 +362,21 @@ fn is_seq_item(text: &str) -> bool {
     text == "-" || text.starts_with("- ")
 }
 
-/// Split `key: rest` at the first `:` followed by a blank or the end of line, outside quotes.
+/// Split `key: rest` at the first `:` followed by a blank or the end of line, outside quotes (a quote
+/// opens a key only as its first character); `None` for flow text (`[`, `{`) and lines without one.
 fn split_key(text: &str) -> Option<(&str, &str)> {
+    if text.starts_with(['[', '{']) {
+        return None;
+    }
     let bytes = text.as_bytes();
-    let mut quote: Option<u8> = None;
-    let mut i = 0;
-    while i < bytes.len() {
-        let b = bytes[i];
-        match quote {
-            Some(q) => {
-                if b == b'\\' && q == b'"' {
-                    i += 1;
-                } else if b == q {
-                    quote = None;
-                }
-            }
-            None => {
-                if (b == b'"' || b == b'\'') && i == 0 {
-                    quote = Some(b);
-                } else if b == b':' && (i + 1 == bytes.len() || bytes[i + 1] == b' ') {
-                    return Some((&text[..i], &text[i + 1..]));
-                } else if i == 0 && (b == b'[' || b == b'{') {
-                    return None;
-                }
-            }
+    let mut quotes = Quotes::default();
+    for (i, c) in text.char_indices() {
+        if quotes.inside(c) || (i == 0 && quotes.open(c)) {
+            continue;
         }
-        i += 1;
+        if c == ':' && (i + 1 == bytes.len() || bytes[i + 1] == b' ') {
+            return Some((&text[..i], &text[i + 1..]));
+        }
     }
     None
 }
@@ -509,25 +517,18 @@ impl<'a> YamlParser<'a> {
 struct FlowBalance {
     depth: i64,
     started: bool,
-    quote: Option<char>,
+    quotes: Quotes,
 }
 
 impl FlowBalance {
     fn feed(&mut self, text: &str) {
-        let mut escape = false;
+        // A string may go on to the next line; an escape may not.
+        self.quotes.escape = false;
         for c in text.chars() {
-            if let Some(q) = self.quote {
-                if escape {
-                    escape = false;
-                } else if c == '\\' && q == '"' {
-                    escape = true;
-                } else if c == q {
-                    self.quote = None;
-                }
+            if self.quotes.inside(c) || self.quotes.open(c) {
                 continue;
             }
             match c {
-                '"' | '\'' => self.quote = Some(c),
                 '[' | '{' => {
                     self.depth += 1;
                     self.started = true;
@@ -538,7 +539,7 @@ impl FlowBalance {
         }
     }
     fn closed(&self) -> bool {
-        self.started && self.depth <= 0 && self.quote.is_none()
+        self.started && self.depth <= 0 && self.quotes.quote.is_none()
     }
 }
 
@@ -690,27 +691,21 @@ impl FlowParser<'_> {
     fn token(&mut self, stops: &[char]) -> Result<String, StorageError> {
         let start_line = self.line();
         let mut out = String::new();
-        let mut quote: Option<char> = None;
-        let mut escape = false;
+        let mut quotes = Quotes::default();
         while let Some(&(_, text)) = self.pieces.get(self.piece) {
             let Some(c) = text.get(self.at..).and_then(|s| s.chars().next()) else {
-                if quote.is_some() {
+                if quotes.quote.is_some() {
                     return Err(syntax(start_line, "a quoted string does not end on its line"));
                 }
                 break;
             };
-            if let Some(q) = quote {
-                if escape {
-                    escape = false;
-                } else if c == '\\' && q == '"' {
-                    escape = true;
-                } else if c == q {
-                    quote = None;
+            if !quotes.inside(c) {
+                if stops.contains(&c) {
+                    break;
                 }
-            } else if stops.contains(&c) {
-                break;
-            } else if (c == '"' || c == '\'') && out.trim().is_empty() {
-                quote = Some(c);
+                if out.trim().is_empty() {
+                    quotes.open(c);
+                }
             }
             out.push(c);
             self.at += c.len_utf8();
