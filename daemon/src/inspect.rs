@@ -38,6 +38,8 @@ pub struct Inspection {
     pub calibration_format: Option<String>,
     /// Calibration files: every camera.
     pub cameras: Option<Vec<CameraInfo>>,
+    /// What the reader tolerated in a malformed file (C3D), one sentence each.
+    pub notes: Option<Vec<String>>,
 }
 
 /// One camera of a calibration file.
@@ -136,6 +138,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
                     }
                     .into(),
                 ),
+                notes: Some(f.notes.clone()),
                 ..Inspection::default()
             })
         }
@@ -251,6 +254,9 @@ pub fn describe(i: &Inspection) -> String {
     }
     if let Some(p) = &i.processor {
         s += &format!("processor: {p}\n");
+    }
+    for n in i.notes.iter().flatten() {
+        s += &format!("note: {n}\n");
     }
     if let Some(cams) = &i.cameras {
         s += &format!("calibration: {} ({} cameras)\n", opt(i.calibration_format.clone()), cams.len());

@@ -94,6 +94,8 @@ fn synthetic() -> C3dFile {
         processor: Processor::Intel,
         software: format!("mocapd {}", env!("CARGO_PKG_VERSION")),
         events: Vec::new(),
+        notes: Vec::new(),
+        groups: Vec::new(),
     }
 }
 
@@ -270,7 +272,16 @@ fn our_reader_agrees_with_ezc3d_on_the_reference_files() {
             Ezc3d::Unavailable => return,
         };
         assert_eq!(got["points"], ours.point_labels.len(), "{name}: points");
-        assert_eq!(got["frames"], ours.frames.len(), "{name}: frames");
+        if ours.notes.is_empty() {
+            assert_eq!(got["frames"], ours.frames.len(), "{name}: frames");
+        } else {
+            // A file whose declared frame count its data cannot hold (sample27_kyowadengyo): we read the
+            // whole frames it holds but drop trailing frames of nothing but zero bytes (block padding);
+            // ezc3d reads up to the end of the file, padding included (sample27: 145 against our 144).
+            let theirs = got["frames"].as_u64().unwrap() as usize;
+            assert!(ours.frames.len() <= theirs && theirs - ours.frames.len() <= 1, "{name}: frames {theirs} vs ours");
+            eprintln!("{name}: tolerated ({}); ezc3d reads {theirs} frames", ours.notes.join("; "));
+        }
         assert!((f64_of(&got["rate_hz"]) - f64::from(ours.point_rate_hz)).abs() < 1e-3, "{name}: rate");
         let labels: Vec<&str> = got["labels"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
         let n = labels.len().min(ours.point_labels.len());

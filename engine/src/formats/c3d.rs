@@ -2,8 +2,10 @@
 //!
 //! # Layout (what the writer produces and the reader expects)
 //!
-//! A C3D file is a sequence of 512-byte blocks; a "word" is 2 bytes. Everything here is
-//! little-endian (the Intel processor type, 84).
+//! A C3D file is a sequence of 512-byte blocks; a "word" is 2 bytes. The writer writes the Intel
+//! processor type (84): little-endian words, IEEE reals. The reader also takes DEC (85: little-endian
+//! words, VAX F-floating reals) and SGI/MIPS (86: big-endian words, IEEE reals); the processor byte
+//! (parameter section byte 4) sets the byte order of everything, header included.
 //!
 //! * **Block 1, header.** Byte 0: first parameter block (2). Byte 1: key `0x50`. Then, by 1-based word:
 //!   2 point count; 3 analog measurements per frame (channels x samples per frame); 4 and 5 first and
@@ -56,11 +58,13 @@
 //!
 //! # What the reader handles
 //!
-//! Intel files, integer and float, with `POINT:SCALE`, residual and mask unpacking, analog channels
+//! Integer and float files, with `POINT:SCALE`, residual and mask unpacking, analog channels
 //! converted as `(raw - ANALOG:OFFSET) x ANALOG:SCALE x ANALOG:GEN_SCALE` (offsets signed unless
 //! `ANALOG:FORMAT = UNSIGNED`, with -32768 read as 32768), `LABELS2`-style
 //! continuation parameters, and frame counts past 65535 (see "Frame count" above).
-//! DEC and SGI/MIPS files are recognised and rejected with [`C3dError::Unsupported`]. Every read is
+//! Intel, DEC and SGI/MIPS processor types (the c3d.org sample01 trial reads identically from all
+//! three). A file whose data holds fewer frames than it declares keeps the whole frames it holds
+//! (trailing all-zero frames taken as padding) and says so in [`C3dFile::notes`]. Every read is
 //! bounds-checked: malformed input gives a [`C3dError`], never a panic.
 //!
 //! Sources: ezc3d `src/Header.cpp`, `Parameters.cpp`, `Parameter.cpp`, `Point.cpp`; py-c3d
@@ -163,7 +167,76 @@ pub struct C3dFile {
     /// seconds), in file order. Read tolerantly: a malformed `EVENT` group gives no events rather than
     /// losing the file. Not written yet.
     pub events: Vec<C3dEvent>,
+    /// What the reader tolerated in a malformed file, one sentence each (empty for a sound file; the
+    /// writer ignores it), e.g. a frame count the data cannot hold.
+    pub notes: Vec<String>,
+    /// Every parameter group of the file with the parameters not mapped to the fields above (force
+    /// plates, subjects, events, vendor groups, `POINT:X_SCREEN`, ...), in file order. The writer
+    /// writes them all back after its own, so a read-write round trip keeps every parameter group;
+    /// the four groups it writes itself (POINT, ANALOG, TRIAL, MANUFACTURER) appear here only when
+    /// they hold parameters beyond its own.
+    pub groups: Vec<C3dGroup>,
 }
+
+/// One parameter group of a C3D file, with the parameters the reader does not map to [`C3dFile`]'s
+/// own fields (see [`C3dFile::groups`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct C3dGroup {
+    /// The group's name (`FORCE_PLATFORM`, `SUBJECTS`, `EVENT`, ...).
+    pub name: String,
+    /// Its description.
+    pub description: String,
+    /// Its parameters, in file order.
+    pub parameters: Vec<C3dParameter>,
+}
+
+/// One parameter of a C3D group, as stored (numbers in their C3D type, any processor decoded).
+#[derive(Debug, Clone, PartialEq)]
+pub struct C3dParameter {
+    /// The parameter's name.
+    pub name: String,
+    /// Its description.
+    pub description: String,
+    /// Dimensions, first fastest (empty for a scalar).
+    pub dims: Vec<usize>,
+    /// The values.
+    pub value: C3dValue,
+}
+
+/// The data of a [`C3dParameter`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum C3dValue {
+    /// Characters (type -1), fixed-width strings padded with spaces, as bytes.
+    Char(Vec<u8>),
+    /// Bytes (type 1).
+    Byte(Vec<u8>),
+    /// 16-bit integers (type 2).
+    Int(Vec<i16>),
+    /// 32-bit reals (type 4).
+    Float(Vec<f32>),
+}
+
+/// Whether the writer writes `GROUP:NAME` itself from [`C3dFile`]'s fields (so the reader does not
+/// keep it in [`C3dFile::groups`] and the writer does not copy it from there). Continuations
+/// (`LABELS2`, ...) count as their first parameter. `ANALOG:FORMAT` and `BITS` describe integer
+/// samples, which the writer never writes.
+fn managed(group: &str, name: &str) -> bool {
+    let base = name.trim_end_matches(|c: char| c.is_ascii_digit());
+    let base = if base.len() < name.len() && !base.is_empty() { base } else { name };
+    let is = |names: &[&str]| names.iter().any(|n| n.eq_ignore_ascii_case(name) || n.eq_ignore_ascii_case(base));
+    match group.to_ascii_uppercase().as_str() {
+        "POINT" => {
+            is(&["USED", "SCALE", "RATE", "DATA_START", "FRAMES", "LABELS", "DESCRIPTIONS", "UNITS", "LONG_FRAMES"])
+        }
+        "ANALOG" => is(&["USED", "RATE", "GEN_SCALE", "LABELS", "SCALE", "OFFSET", "UNITS", "FORMAT", "BITS"]),
+        "TRIAL" => is(&["ACTUAL_START_FIELD", "ACTUAL_END_FIELD"]),
+        "MANUFACTURER" => is(&["COMPANY", "SOFTWARE", "VERSION_LABEL"]),
+        _ => false,
+    }
+}
+
+/// The groups the writer always writes, with their ids.
+const WRITER_GROUPS: [(&str, u8); 4] = [("POINT", 1), ("ANALOG", 2), ("TRIAL", 3), ("MANUFACTURER", 4)];
 
 /// One event of a C3D file (`EVENT` parameter group).
 #[derive(Debug, Clone, PartialEq)]
@@ -192,6 +265,8 @@ impl Default for C3dFile {
             processor: Processor::Intel,
             software: String::new(),
             events: Vec::new(),
+            notes: Vec::new(),
+            groups: Vec::new(),
         }
     }
 }
@@ -396,22 +471,40 @@ impl ParamSection {
         ParamSection { buf: vec![1, KEY, 0, Processor::Intel.code()] }
     }
 
-    fn group(&mut self, id: u8, name: &str) {
+    /// A group record with a description (at most 255 bytes, checked by the caller).
+    fn group_described(&mut self, id: u8, name: &str, description: &str) {
+        let description = description_bytes(description);
         self.buf.push(name.len() as u8);
         self.buf.push(0u8.wrapping_sub(id)); // -id as i8
         self.buf.extend_from_slice(name.as_bytes());
-        self.buf.extend_from_slice(&3u16.to_le_bytes()); // offset field (2) + description length (1)
-        self.buf.push(0);
+        // Offset field (2) + description length (1) + description.
+        self.buf.extend_from_slice(&(3 + description.len() as u16).to_le_bytes());
+        self.buf.push(description.len() as u8);
+        self.buf.extend_from_slice(description.as_bytes());
     }
 
     /// Appends a parameter; returns the byte position of its data in the section.
     fn record(&mut self, group: u8, name: &str, kind: i8, dims: &[usize], data: &[u8]) -> Result<usize, C3dError> {
+        self.record_described(group, name, kind, dims, data, "")
+    }
+
+    /// [`Self::record`] with a description (at most 255 bytes, checked by the caller).
+    fn record_described(
+        &mut self,
+        group: u8,
+        name: &str,
+        kind: i8,
+        dims: &[usize],
+        data: &[u8],
+        description: &str,
+    ) -> Result<usize, C3dError> {
+        let description = description_bytes(description);
         let dims8: Vec<u8> = dims
             .iter()
             .map(|&d| u8::try_from(d))
             .collect::<Result<_, _>>()
             .map_err(|_| invalid(format!("parameter {name}: dimensions {dims:?} exceed 255")))?;
-        let offset = 2 + 1 + 1 + dims8.len() + data.len() + 1;
+        let offset = 2 + 1 + 1 + dims8.len() + data.len() + 1 + description.len();
         let offset = u16::try_from(offset).map_err(|_| invalid(format!("parameter {name}: {offset} bytes")))?;
         self.buf.push(name.len() as u8);
         self.buf.push(group);
@@ -422,7 +515,8 @@ impl ParamSection {
         self.buf.extend_from_slice(&dims8);
         let at = self.buf.len();
         self.buf.extend_from_slice(data);
-        self.buf.push(0); // no description
+        self.buf.push(description.len() as u8);
+        self.buf.extend_from_slice(description.as_bytes());
         Ok(at)
     }
 
@@ -489,11 +583,26 @@ impl ParamSection {
     }
 }
 
+/// A description as written: free text of at most 255 bytes, cut at a character boundary (a longer
+/// one, which only a damaged file gives, loses its tail rather than the file its rewrite).
+fn description_bytes(description: &str) -> &str {
+    let mut end = description.len().min(255);
+    while !description.is_char_boundary(end) {
+        end -= 1;
+    }
+    &description[..end]
+}
+
 fn check_str(what: &str, s: &str) -> Result<(), C3dError> {
     if s.len() > 255 {
         return Err(invalid(format!("{what} {s:?} is {} bytes; C3D strings hold at most 255", s.len())));
     }
     Ok(())
+}
+
+/// The description of the group called `name` in `groups` (any case), or "".
+fn group_description<'g>(groups: &'g [C3dGroup], name: &str) -> &'g str {
+    groups.iter().find(|g| g.name.eq_ignore_ascii_case(name)).map_or("", |g| g.description.as_str())
 }
 
 /// Builds the parameter section; returns it and the 1-based first data block.
@@ -509,7 +618,7 @@ fn parameters(file: &C3dFile, plan: &Plan) -> Result<(Vec<u8>, u16), C3dError> {
 
     let n_frames = file.frames.len();
     let mut ps = ParamSection::new();
-    ps.group(G_POINT, "POINT");
+    ps.group_described(G_POINT, "POINT", group_description(&file.groups, "POINT"));
     ps.int(G_POINT, "USED", plan.n_points as u16)?;
     ps.float(G_POINT, "SCALE", -plan.residual_step)?;
     ps.float(G_POINT, "RATE", file.point_rate_hz)?;
@@ -529,7 +638,7 @@ fn parameters(file: &C3dFile, plan: &Plan) -> Result<(Vec<u8>, u16), C3dError> {
     ps.series("DESCRIPTIONS", descriptions, |ps, name, chunk| ps.strings(G_POINT, name, chunk))?;
     ps.string(G_POINT, "UNITS", &file.point_units)?;
 
-    ps.group(G_ANALOG, "ANALOG");
+    ps.group_described(G_ANALOG, "ANALOG", group_description(&file.groups, "ANALOG"));
     ps.int(G_ANALOG, "USED", plan.channels as u16)?;
     ps.float(G_ANALOG, "RATE", if file.analog_rate_hz.is_finite() { file.analog_rate_hz } else { 0.0 })?;
     ps.float(G_ANALOG, "GEN_SCALE", 1.0)?;
@@ -540,20 +649,70 @@ fn parameters(file: &C3dFile, plan: &Plan) -> Result<(Vec<u8>, u16), C3dError> {
 
     // 32-bit frame numbers as two u16 words, low word first.
     let split = |v: u32| [(v & 0xFFFF) as u16, (v >> 16) as u16];
-    ps.group(G_TRIAL, "TRIAL");
+    ps.group_described(G_TRIAL, "TRIAL", group_description(&file.groups, "TRIAL"));
     ps.ints(G_TRIAL, "ACTUAL_START_FIELD", &split(plan.first_frame))?;
     ps.ints(G_TRIAL, "ACTUAL_END_FIELD", &split(plan.last_frame))?;
 
-    ps.group(G_MANUFACTURER, "MANUFACTURER");
+    ps.group_described(G_MANUFACTURER, "MANUFACTURER", group_description(&file.groups, "MANUFACTURER"));
     ps.string(G_MANUFACTURER, "COMPANY", "mocapd")?;
     ps.string(G_MANUFACTURER, "SOFTWARE", &file.software)?;
     ps.string(G_MANUFACTURER, "VERSION_LABEL", env!("CARGO_PKG_VERSION"))?;
+    extra_groups(&mut ps, &file.groups)?;
 
     let (mut section, blocks) = ps.finish()?;
     // Header block 1, parameters from block 2, data right after them.
     let data_start = 2 + u16::from(blocks);
     section[data_start_at..data_start_at + 2].copy_from_slice(&data_start.to_le_bytes());
     Ok((section, data_start))
+}
+
+/// The groups of [`C3dFile::groups`], after the writer's own: parameters the writer manages are
+/// skipped, groups of the same name (any case) share an id, new groups take ids from 5.
+fn extra_groups(ps: &mut ParamSection, groups: &[C3dGroup]) -> Result<(), C3dError> {
+    let mut ids: Vec<(String, u8)> = WRITER_GROUPS.iter().map(|(n, id)| ((*n).to_string(), *id)).collect();
+    for g in groups {
+        let name_ok = |what: &str, n: &str| {
+            if n.is_empty() || n.len() > 127 || !n.bytes().all(|b| b.is_ascii_graphic()) {
+                Err(invalid(format!("{what} {n:?} must be 1-127 printable ASCII characters without spaces")))
+            } else {
+                Ok(())
+            }
+        };
+        name_ok("group name", &g.name)?;
+        let id = match ids.iter().find(|(n, _)| n.eq_ignore_ascii_case(&g.name)) {
+            Some((_, id)) => *id,
+            None => {
+                let id = u8::try_from(ids.len() + 1)
+                    .ok()
+                    .filter(|&id| id <= 127)
+                    .ok_or_else(|| invalid("more than 127 parameter groups"))?;
+                ps.group_described(id, &g.name, &g.description);
+                ids.push((g.name.clone(), id));
+                id
+            }
+        };
+        for p in &g.parameters {
+            name_ok("parameter name", &p.name)?;
+            if managed(&g.name, &p.name) {
+                continue;
+            }
+            let count: usize = p.dims.iter().product();
+            let (kind, data, len): (i8, Vec<u8>, usize) = match &p.value {
+                C3dValue::Char(b) => (TYPE_CHAR, b.clone(), b.len()),
+                C3dValue::Byte(b) => (1, b.clone(), b.len()),
+                C3dValue::Int(v) => (TYPE_INT, v.iter().flat_map(|x| x.to_le_bytes()).collect(), v.len()),
+                C3dValue::Float(v) => (TYPE_FLOAT, v.iter().flat_map(|x| x.to_le_bytes()).collect(), v.len()),
+            };
+            if len != count {
+                return Err(invalid(format!(
+                    "parameter {}:{} has {len} values for dimensions {:?}",
+                    g.name, p.name, p.dims
+                )));
+            }
+            ps.record_described(id, &p.name, kind, &p.dims, &data, &p.description)?;
+        }
+    }
+    Ok(())
 }
 
 fn header(file: &C3dFile, plan: &Plan, data_start: u16) -> [u8; BLOCK] {
@@ -645,14 +804,56 @@ fn u8_at(bytes: &[u8], offset: usize, what: &'static str) -> Result<u8, C3dError
     bytes.get(offset).copied().ok_or(C3dError::Truncated { what, offset })
 }
 
-fn u16_at(bytes: &[u8], offset: usize, what: &'static str) -> Result<u16, C3dError> {
-    let b = bytes_at(bytes, offset, 2, what)?;
-    Ok(u16::from_le_bytes([b[0], b[1]]))
+/// How a file's processor type stores numbers: Intel little-endian IEEE; DEC little-endian 16-bit
+/// words and VAX F-floating reals; SGI/MIPS big-endian IEEE.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Codec(Processor);
+
+impl Codec {
+    fn u16(self, b: [u8; 2]) -> u16 {
+        match self.0 {
+            Processor::Intel | Processor::Dec => u16::from_le_bytes(b),
+            Processor::Mips => u16::from_be_bytes(b),
+        }
+    }
+
+    fn i16(self, b: [u8; 2]) -> i16 {
+        self.u16(b) as i16
+    }
+
+    /// A 4-byte real. DEC's VAX F-floating is two little-endian 16-bit words, the one with the sign,
+    /// the 8-bit exponent (bias 128) and the top 7 fraction bits first, with the value `0.1f x 2^(e -
+    /// 128)`: swapping the words gives IEEE single's bit layout, whose value `1.f x 2^(e - 127)` is 4
+    /// times the VAX one. An exponent of 0 is zero (VAX has no denormals; its "reserved operand", sign
+    /// set with exponent 0, reads as NaN).
+    fn f32(self, b: [u8; 4]) -> f32 {
+        match self.0 {
+            Processor::Intel => f32::from_le_bytes(b),
+            Processor::Mips => f32::from_be_bytes(b),
+            Processor::Dec => {
+                let bits = u32::from_le_bytes([b[2], b[3], b[0], b[1]]);
+                if bits & 0x7F80_0000 == 0 {
+                    if bits & 0x8000_0000 == 0 {
+                        0.0
+                    } else {
+                        f32::NAN
+                    }
+                } else {
+                    f32::from_bits(bits) / 4.0
+                }
+            }
+        }
+    }
 }
 
-fn f32_at(bytes: &[u8], offset: usize, what: &'static str) -> Result<f32, C3dError> {
+fn u16_at(codec: Codec, bytes: &[u8], offset: usize, what: &'static str) -> Result<u16, C3dError> {
+    let b = bytes_at(bytes, offset, 2, what)?;
+    Ok(codec.u16([b[0], b[1]]))
+}
+
+fn f32_at(codec: Codec, bytes: &[u8], offset: usize, what: &'static str) -> Result<f32, C3dError> {
     let b = bytes_at(bytes, offset, 4, what)?;
-    Ok(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    Ok(codec.f32([b[0], b[1], b[2], b[3]]))
 }
 
 /// C3D text: trailing spaces and NULs dropped; UTF-8 if valid, else Latin-1.
@@ -680,11 +881,13 @@ struct RawParam<'a> {
     kind: ParamKind,
     dims: Vec<usize>,
     data: &'a [u8],
+    codec: Codec,
+    description: String,
 }
 
 struct Params<'a> {
-    /// (id, name) of each group record.
-    groups: Vec<(u8, String)>,
+    /// (id, name, description) of each group record.
+    groups: Vec<(u8, String, String)>,
     params: Vec<RawParam<'a>>,
 }
 
@@ -705,9 +908,9 @@ impl Found<'_, '_> {
         Ok(match self.param.kind {
             ParamKind::Char => return Err(self.bad("is a character parameter, expected numbers")),
             ParamKind::Byte => d.iter().map(|&b| f64::from(b)).collect(),
-            ParamKind::Int => d.chunks_exact(2).map(|c| f64::from(i16::from_le_bytes([c[0], c[1]]))).collect(),
+            ParamKind::Int => d.chunks_exact(2).map(|c| f64::from(self.param.codec.i16([c[0], c[1]]))).collect(),
             ParamKind::Float => {
-                d.chunks_exact(4).map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect()
+                d.chunks_exact(4).map(|c| f64::from(self.param.codec.f32([c[0], c[1], c[2], c[3]]))).collect()
             }
         })
     }
@@ -717,7 +920,7 @@ impl Found<'_, '_> {
     fn unsigned(&self) -> Result<Vec<u32>, C3dError> {
         let d = self.param.data;
         match self.param.kind {
-            ParamKind::Int => Ok(d.chunks_exact(2).map(|c| u32::from(u16::from_le_bytes([c[0], c[1]]))).collect()),
+            ParamKind::Int => Ok(d.chunks_exact(2).map(|c| u32::from(self.param.codec.u16([c[0], c[1]]))).collect()),
             ParamKind::Byte => Ok(d.iter().map(|&b| u32::from(b)).collect()),
             ParamKind::Float | ParamKind::Char => self
                 .numbers()?
@@ -741,7 +944,8 @@ impl Found<'_, '_> {
         if self.param.kind != ParamKind::Int {
             return self.numbers();
         }
-        let words = self.param.data.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]));
+        let codec = self.param.codec;
+        let words = self.param.data.chunks_exact(2).map(|c| codec.i16([c[0], c[1]]));
         Ok(words.map(|v| if unsigned || v == i16::MIN { f64::from(v as u16) } else { f64::from(v) }).collect())
     }
 
@@ -773,7 +977,7 @@ impl Found<'_, '_> {
 impl<'a> Params<'a> {
     fn get<'p>(&'p self, group: &'static str, name: &str) -> Option<Found<'p, 'a>> {
         let ids: Vec<u8> =
-            self.groups.iter().filter(|(_, g)| g.eq_ignore_ascii_case(group)).map(|(id, _)| *id).collect();
+            self.groups.iter().filter(|(_, g, _)| g.eq_ignore_ascii_case(group)).map(|(id, _, _)| *id).collect();
         self.params
             .iter()
             .find(|p| ids.contains(&p.group_id) && p.name.eq_ignore_ascii_case(name))
@@ -802,7 +1006,7 @@ impl<'a> Params<'a> {
 }
 
 /// Parses the parameter records from `start` (the first byte of the parameter section).
-fn parse_parameters(bytes: &[u8], start: usize) -> Result<Params<'_>, C3dError> {
+fn parse_parameters(bytes: &[u8], start: usize, codec: Codec) -> Result<Params<'_>, C3dError> {
     let mut groups = Vec::new();
     let mut params = Vec::new();
     let mut pos = start + 4;
@@ -815,10 +1019,15 @@ fn parse_parameters(bytes: &[u8], start: usize) -> Result<Params<'_>, C3dError> 
         let n = usize::from(name_len.unsigned_abs());
         let name = decode_text(bytes_at(bytes, pos + 2, n, "parameter name")?);
         let offset_at = pos + 2 + n;
-        let offset = u16_at(bytes, offset_at, "parameter record offset")?;
+        let offset = u16_at(codec, bytes, offset_at, "parameter record offset")?;
         let body = offset_at + 2;
+        // A description, read tolerantly: a record cut short keeps an empty one.
+        let description_at = |at: usize| {
+            let len = bytes.get(at).map_or(0, |&n| usize::from(n));
+            bytes.get(at + 1..at + 1 + len).map(decode_text).unwrap_or_default()
+        };
         if id < 0 {
-            groups.push((id.unsigned_abs(), name));
+            groups.push((id.unsigned_abs(), name, description_at(body)));
         } else {
             let kind = match u8_at(bytes, body, "parameter type")? as i8 {
                 -1 => Some(ParamKind::Char),
@@ -841,7 +1050,8 @@ fn parse_parameters(bytes: &[u8], start: usize) -> Result<Params<'_>, C3dError> 
                     .try_fold(elem, |acc, &d| acc.checked_mul(d))
                     .ok_or(C3dError::Truncated { what: "parameter data", offset: body })?;
                 let data = bytes_at(bytes, body + 2 + ndims, len, "parameter data")?;
-                params.push(RawParam { group_id: id as u8, name, kind, dims, data });
+                let description = description_at(body + 2 + ndims + len);
+                params.push(RawParam { group_id: id as u8, name, kind, dims, data, codec, description });
             }
         }
         if offset == 0 {
@@ -852,7 +1062,7 @@ fn parse_parameters(bytes: &[u8], start: usize) -> Result<Params<'_>, C3dError> 
     Ok(Params { groups, params })
 }
 
-/// The header words the reader uses (Intel byte order).
+/// The header words the reader uses (in the file's processor byte order).
 struct Header {
     points: u16,
     analog_per_frame: u16,
@@ -865,17 +1075,17 @@ struct Header {
 }
 
 impl Header {
-    fn parse(h: &[u8]) -> Result<Self, C3dError> {
-        let w = |word: usize| u16_at(h, 2 * (word - 1), "header");
+    fn parse(h: &[u8], codec: Codec) -> Result<Self, C3dError> {
+        let w = |word: usize| u16_at(codec, h, 2 * (word - 1), "header");
         Ok(Header {
             points: w(2)?,
             analog_per_frame: w(3)?,
             first_frame: w(4)?,
             last_frame: w(5)?,
-            scale: f32_at(h, 12, "header")?,
+            scale: f32_at(codec, h, 12, "header")?,
             data_start: w(9)?,
             samples_per_frame: w(10)?,
-            rate: f32_at(h, 20, "header")?,
+            rate: f32_at(codec, h, 20, "header")?,
         })
     }
 }
@@ -944,11 +1154,12 @@ fn count(found: &Found<'_, '_>, value: Option<u32>) -> Result<Option<usize>, C3d
 
 /// Reads a C3D file from its bytes.
 ///
-/// Intel files only for now: DEC and SGI/MIPS files give [`C3dError::Unsupported`]. Parameters are
+/// Intel, DEC and SGI/MIPS processor types. Parameters are
 /// preferred over the header where both exist (`POINT:USED`, `POINT:SCALE`, `POINT:RATE`,
 /// `ANALOG:USED`, `POINT:FRAMES`), as ezc3d does; the header gives the data block and the first
 /// frame number. When the data cannot hold the `POINT:FRAMES` count but holds the header's range,
-/// the header's range is used. Malformed input gives an error, never a panic.
+/// the header's range is used; when neither fits, the whole frames the data holds, with a note.
+/// Malformed input gives an error, never a panic.
 pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
     let header_block = bytes_at(bytes, 0, BLOCK, "header block")?;
     if header_block[1] != KEY {
@@ -962,18 +1173,10 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
     }
     let param_start = (param_block - 1) * BLOCK;
     let code = u8_at(bytes, param_start + 3, "parameter section header")?;
-    match Processor::from_code(code) {
-        Some(Processor::Intel) => {}
-        Some(Processor::Dec) => {
-            return Err(C3dError::Unsupported("DEC/VAX processor type (85) files are not read yet".into()));
-        }
-        Some(Processor::Mips) => {
-            return Err(C3dError::Unsupported("SGI/MIPS processor type (86) files are not read yet".into()));
-        }
-        None => return Err(C3dError::BadProcessor(code)),
-    }
-    let header = Header::parse(header_block)?;
-    let params = parse_parameters(bytes, param_start)?;
+    let processor = Processor::from_code(code).ok_or(C3dError::BadProcessor(code))?;
+    let codec = Codec(processor);
+    let header = Header::parse(header_block, codec)?;
+    let params = parse_parameters(bytes, param_start, codec)?;
 
     // Points.
     let n_points = match params.get("POINT", "USED") {
@@ -1070,8 +1273,34 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         n.checked_mul(stride).and_then(|len| len.checked_add(data_offset)).is_some_and(|end| end <= bytes.len())
     };
     // A POINT:FRAMES that the data cannot hold, where the header's range fits, is taken as wrong
-    // (sample13_Phoenix_Dance says 500 frames and holds the header's 499).
-    let n_frames = if !fits(range.declared) && fits(range.header) { range.header } else { range.declared };
+    // (sample13_Phoenix_Dance says 500 frames and holds the header's 499). When neither fits, the whole
+    // frames the data holds are read and the shortfall noted (sample27_kyowadengyo: the header says
+    // 152 frames of 11 points, POINT:USED 12 points, and the data holds 145 frames of 12, which is what
+    // ezc3d reads): a file cut short keeps every frame it has.
+    let mut notes = Vec::new();
+    let n_frames = if fits(range.declared) {
+        range.declared
+    } else if fits(range.header) {
+        range.header
+    } else if stride > 0 && range.declared > 0 {
+        let mut held = bytes.len().saturating_sub(data_offset) / stride;
+        // Frames of nothing but zero bytes at the end are block padding, not data.
+        while held > 0 && bytes[data_offset + (held - 1) * stride..data_offset + held * stride].iter().all(|&b| b == 0)
+        {
+            held -= 1;
+        }
+        if held == 0 {
+            return Err(C3dError::Truncated { what: "point and analog data", offset: data_offset });
+        }
+        notes.push(format!(
+            "the file declares {} frames (the header's range: {}) but its data holds {held} whole frames of \
+             {n_points} points and {analog_values} analog values: read those {held}",
+            range.declared, range.header
+        ));
+        held
+    } else {
+        range.declared
+    };
 
     let mut frames = Vec::new();
     let mut analog = Vec::new();
@@ -1093,9 +1322,12 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
             for p in 0..n_points {
                 let at = p * point_size;
                 points.push(if is_float {
-                    let w = f32_at(frame, at + 12, "point")?;
-                    let xyz =
-                        [f32_at(frame, at, "point")?, f32_at(frame, at + 4, "point")?, f32_at(frame, at + 8, "point")?];
+                    let w = f32_at(codec, frame, at + 12, "point")?;
+                    let xyz = [
+                        f32_at(codec, frame, at, "point")?,
+                        f32_at(codec, frame, at + 4, "point")?,
+                        f32_at(codec, frame, at + 8, "point")?,
+                    ];
                     // A negative (or NaN) 4th word marks an invalid point; so do NaN coordinates,
                     // which Vicon writes for missing points with a 4th word of 0.
                     if w >= 0.0 && xyz.iter().all(|c| c.is_finite()) {
@@ -1109,7 +1341,7 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
                         None
                     }
                 } else {
-                    let i16_at = |off: usize| u16_at(frame, at + off, "point").map(|v| v as i16);
+                    let i16_at = |off: usize| u16_at(codec, frame, at + off, "point").map(|v| v as i16);
                     let w = i16_at(6)?;
                     if w >= 0 {
                         Some(PointSample {
@@ -1133,9 +1365,9 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
                 for i in 0..analog_values {
                     let at = base + i * analog_size;
                     let raw = if is_float {
-                        f64::from(f32_at(frame, at, "analog sample")?)
+                        f64::from(f32_at(codec, frame, at, "analog sample")?)
                     } else {
-                        let v = u16_at(frame, at, "analog sample")?;
+                        let v = u16_at(codec, frame, at, "analog sample")?;
                         if unsigned_format {
                             f64::from(v)
                         } else {
@@ -1151,6 +1383,7 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
     }
 
     let events = read_events(&params).unwrap_or_default();
+    let groups = kept_groups(&params);
     Ok(C3dFile {
         point_labels,
         point_descriptions,
@@ -1161,10 +1394,48 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         analog_labels,
         analog_rate_hz,
         analog,
-        processor: Processor::Intel,
+        processor,
         software,
         events,
+        notes,
+        groups,
     })
+}
+
+/// Every group with its parameters that [`managed`] does not cover (see [`C3dFile::groups`]).
+/// Groups of the same name (any case) are merged; parameters of a group id without a group record
+/// are dropped.
+fn kept_groups(params: &Params<'_>) -> Vec<C3dGroup> {
+    let mut out: Vec<C3dGroup> = Vec::new();
+    for (id, gname, description) in &params.groups {
+        let parameters: Vec<C3dParameter> = params
+            .params
+            .iter()
+            .filter(|p| p.group_id == *id && !managed(gname, &p.name))
+            .map(|p| {
+                let codec = p.codec;
+                let value = match p.kind {
+                    ParamKind::Char => C3dValue::Char(p.data.to_vec()),
+                    ParamKind::Byte => C3dValue::Byte(p.data.to_vec()),
+                    ParamKind::Int => C3dValue::Int(p.data.chunks_exact(2).map(|c| codec.i16([c[0], c[1]])).collect()),
+                    ParamKind::Float => {
+                        C3dValue::Float(p.data.chunks_exact(4).map(|c| codec.f32([c[0], c[1], c[2], c[3]])).collect())
+                    }
+                };
+                C3dParameter { name: p.name.clone(), description: p.description.clone(), dims: p.dims.clone(), value }
+            })
+            .collect();
+        if let Some(g) = out.iter_mut().find(|g| g.name.eq_ignore_ascii_case(gname)) {
+            g.parameters.extend(parameters);
+            continue;
+        }
+        let writer_group = WRITER_GROUPS.iter().any(|(n, _)| n.eq_ignore_ascii_case(gname));
+        if writer_group && parameters.is_empty() {
+            continue;
+        }
+        out.push(C3dGroup { name: gname.clone(), description: description.clone(), parameters });
+    }
+    out
 }
 
 /// The `EVENT` group's events; `None` when it is absent or malformed.
@@ -1232,6 +1503,8 @@ mod tests {
             processor: Processor::Intel,
             software: "mocapd test".into(),
             events: Vec::new(),
+            notes: Vec::new(),
+            groups: Vec::new(),
         }
     }
 
@@ -1277,7 +1550,7 @@ mod tests {
         let bytes = write(&file);
         assert_eq!(word(&bytes, 4), 3);
         assert_eq!(word(&bytes, 5), 0xFFFF, "header last frame saturates");
-        let params = parse_parameters(&bytes, BLOCK).unwrap();
+        let params = parse_parameters(&bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         let end = params.get("TRIAL", "ACTUAL_END_FIELD").unwrap().unsigned().unwrap();
         assert_eq!(end, vec![70_002 & 0xFFFF, 70_002 >> 16]);
         let frames = params.get("POINT", "FRAMES").unwrap();
@@ -1310,7 +1583,7 @@ mod tests {
 
     /// Overwrites the value of an int16 scalar parameter in a written file.
     fn patch_int(bytes: &mut [u8], group: &'static str, name: &str, value: u16) {
-        let params = parse_parameters(bytes, BLOCK).unwrap();
+        let params = parse_parameters(bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         let found = params.get(group, name).unwrap();
         assert_eq!(found.param.kind, ParamKind::Int);
         let at = found.param.data.as_ptr() as usize - bytes.as_ptr() as usize;
@@ -1333,10 +1606,13 @@ mod tests {
         let mut undeclared = bytes.clone();
         patch_int(&mut undeclared, "POINT", "FRAMES", 0);
         assert_eq!(read_c3d(&undeclared).unwrap(), file);
-        // Neither fits: an error, not a short read.
+        // Neither fits: the whole frames the data holds (not the zero padding after them), noted.
         let mut both = wrong.clone();
         both[8..10].copy_from_slice(&40u16.to_le_bytes());
-        assert!(matches!(read_c3d(&both), Err(C3dError::Truncated { .. })));
+        let short = read_c3d(&both).unwrap();
+        assert_eq!(short.frames, file.frames);
+        assert_eq!(short.notes.len(), 1, "{:?}", short.notes);
+        assert!(short.notes[0].contains("holds 30 whole frames"), "{:?}", short.notes);
     }
 
     #[test]
@@ -1374,7 +1650,7 @@ mod tests {
             ..C3dFile::default()
         };
         let bytes = write(&file);
-        let params = parse_parameters(&bytes, BLOCK).unwrap();
+        let params = parse_parameters(&bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         for (name, n) in [("LABELS", 255), ("LABELS2", 255), ("LABELS3", 90), ("DESCRIPTIONS3", 90)] {
             assert_eq!(params.get("POINT", name).unwrap().strings().unwrap().len(), n, "{name}");
         }
@@ -1406,14 +1682,14 @@ mod tests {
         assert_eq!(bytes[BLOCK + 3], 84);
         let data_start = usize::from(word(&bytes, 9));
         assert_eq!(data_start, 2 + usize::from(bytes[BLOCK + 2]));
-        let params = parse_parameters(&bytes, BLOCK).unwrap();
+        let params = parse_parameters(&bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         assert_eq!(params.get("POINT", "DATA_START").unwrap().first_unsigned().unwrap(), Some(data_start as u32));
         assert_eq!(params.get("POINT", "USED").unwrap().param.kind, ParamKind::Int);
         let labels = params.get("POINT", "LABELS").unwrap();
         assert_eq!(labels.param.dims, vec![15, 12], "fixed width = longest label");
         assert_eq!(&labels.param.data[..15], b"M000           ", "space padded");
         let names = |g: &str| -> Vec<String> {
-            let id = params.groups.iter().find(|(_, n)| n == g).unwrap().0;
+            let id = params.groups.iter().find(|(_, n, _)| n == g).unwrap().0;
             params.params.iter().filter(|p| p.group_id == id).map(|p| p.name.clone()).collect()
         };
         assert_eq!(
@@ -1521,24 +1797,24 @@ mod tests {
         let mut bad = bytes.clone();
         bad[0] = 1;
         assert!(matches!(read_c3d(&bad), Err(C3dError::BadHeader(_))));
-        for (code, expect) in [(85u8, "DEC"), (86, "MIPS")] {
-            let mut other = bytes.clone();
-            other[BLOCK + 3] = code;
-            match read_c3d(&other) {
-                Err(C3dError::Unsupported(msg)) => assert!(msg.contains(expect), "{msg}"),
-                r => panic!("processor {code}: {r:?}"),
-            }
-        }
         let mut bad = bytes.clone();
         bad[BLOCK + 3] = 7;
         assert!(matches!(read_c3d(&bad), Err(C3dError::BadProcessor(7))));
+        // A file cut short keeps the frames it has, and says so.
         let cut = &bytes[..bytes.len() - BLOCK];
-        match read_c3d(cut) {
+        let short = read_c3d(cut).unwrap();
+        let full = read_c3d(&bytes).unwrap();
+        assert!(!short.frames.is_empty() && short.frames.len() < full.frames.len());
+        assert_eq!(short.frames[..], full.frames[..short.frames.len()]);
+        assert!(short.notes[0].contains("whole frames"), "{:?}", short.notes);
+        // Cut inside the first frame: nothing to read, an error.
+        let data_start = usize::from(u16::from_le_bytes([bytes[16], bytes[17]]) - 1) * BLOCK;
+        match read_c3d(&bytes[..data_start + 3]) {
             Err(C3dError::Truncated { what, .. }) => assert_eq!(what, "point and analog data"),
-            r => panic!("{r:?}"),
+            r => panic!("{:?}", r.map(|f| f.frames.len())),
         }
         let mut bad = bytes.clone();
-        let params = parse_parameters(&bytes, BLOCK).unwrap();
+        let params = parse_parameters(&bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         let units = params.get("POINT", "UNITS").unwrap().param.data.as_ptr() as usize - bytes.as_ptr() as usize;
         // Turn POINT:UNITS numeric: its type byte sits 2 + ndims bytes before its data.
         bad[units - 3] = 2;
@@ -1556,7 +1832,7 @@ mod tests {
         let mut file = synthetic(2, 2, 10);
         file.point_labels[0] = "ABCDEFGHIJKLMNO".into();
         let bytes = write(&file);
-        let params = parse_parameters(&bytes, BLOCK).unwrap();
+        let params = parse_parameters(&bytes, BLOCK, Codec(Processor::Intel)).unwrap();
         let used = params.get("POINT", "USED").unwrap().param.data.as_ptr() as usize - bytes.as_ptr() as usize;
         // Rebuild the section by hand: name, offset +2, type 4, the float, then everything after.
         let record = used - 2 - 2 - 4 - 2; // [len, id, "USED", offset(2), type, ndims]
@@ -1635,19 +1911,98 @@ mod tests {
     }
 
     #[test]
-    fn formats_c3d_rejects_dec_and_mips_samples_cleanly() {
-        for (name, what) in [
-            ("sample01_Eb015vr.c3d", "DEC"),
-            ("sample01_Eb015vi.c3d", "DEC"),
-            ("sample01_Eb015sr.c3d", "MIPS"),
-            ("sample01_Eb015si.c3d", "MIPS"),
+    #[allow(clippy::float_cmp)] // exact decodes of exactly representable numbers are the point
+    fn formats_c3d_codecs_decode_known_numbers() {
+        // VAX F-floating 1.0: exponent 129, fraction 0: words 0x4080, 0x0000, each little-endian.
+        assert_eq!(Codec(Processor::Dec).f32([0x80, 0x40, 0x00, 0x00]), 1.0);
+        // -2.5 = -0.101b x 2^2: sign 1, exponent 130, top fraction bits 01: word 0xC120.
+        assert_eq!(Codec(Processor::Dec).f32([0x20, 0xC1, 0x00, 0x00]), -2.5);
+        // A fraction in the low word: 1 + 2^-23 (the smallest step above 1).
+        assert_eq!(Codec(Processor::Dec).f32([0x80, 0x40, 0x01, 0x00]), 1.0 + f32::EPSILON);
+        // Exponent 0: zero, or the reserved operand with the sign set.
+        assert_eq!(Codec(Processor::Dec).f32([0x00, 0x00, 0x12, 0x34]), 0.0);
+        assert!(Codec(Processor::Dec).f32([0x00, 0x80, 0x00, 0x00]).is_nan());
+        assert_eq!(Codec(Processor::Mips).f32(1.5f32.to_be_bytes()), 1.5);
+        assert_eq!(Codec(Processor::Mips).u16([0x12, 0x34]), 0x1234);
+        assert_eq!(Codec(Processor::Dec).u16([0x12, 0x34]), 0x3412);
+        assert_eq!(Codec(Processor::Intel).i16([0xFF, 0xFF]), -1);
+    }
+
+    #[test]
+    #[allow(clippy::float_cmp)] // the twins must agree bit for bit
+    fn formats_c3d_reads_dec_and_mips_samples_as_their_intel_twins() {
+        // sample01 is one trial written by three processor types, in float (r) and integer (i):
+        // Eb015p* Intel, Eb015v* DEC (VAX), Eb015s* SGI/MIPS. Every number must agree with the Intel
+        // twin's: integers exactly; floats exactly too, since VAX F and IEEE single carry the same 24-bit
+        // significand and these values are far from either format's range limits.
+        for (intel, others) in [
+            ("sample01_Eb015pr.c3d", ["sample01_Eb015vr.c3d", "sample01_Eb015sr.c3d"]),
+            ("sample01_Eb015pi.c3d", ["sample01_Eb015vi.c3d", "sample01_Eb015si.c3d"]),
         ] {
-            let Some(bytes) = reference(name) else { return };
-            match read_c3d(&bytes) {
-                Err(C3dError::Unsupported(msg)) => assert!(msg.contains(what), "{name}: {msg}"),
-                r => panic!("{name}: {:?}", r.map(|f| f.frames.len())),
+            let Some(bytes) = reference(intel) else { return };
+            let want = read_c3d(&bytes).unwrap();
+            for (name, processor) in others.iter().zip([Processor::Dec, Processor::Mips]) {
+                let got = read_c3d(&reference(name).unwrap()).unwrap_or_else(|e| panic!("{name}: {e}"));
+                assert_eq!(got.processor, processor, "{name}");
+                assert_eq!(got.point_labels, want.point_labels, "{name}");
+                assert_eq!(got.analog_labels, want.analog_labels, "{name}");
+                assert_eq!(got.point_rate_hz, want.point_rate_hz, "{name}");
+                assert_eq!(got.analog_rate_hz, want.analog_rate_hz, "{name}");
+                assert_eq!(got.first_frame, want.first_frame, "{name}");
+                assert_eq!(got.frames, want.frames, "{name}: points");
+                assert_eq!(got.analog, want.analog, "{name}: analog");
             }
         }
+    }
+
+    #[test]
+    fn formats_c3d_round_trip_keeps_every_parameter_group_of_the_reference_files() {
+        let Some(dir) = crate::formats::require_reference_data() else { return };
+        let mut names: Vec<PathBuf> = std::fs::read_dir(dir.join("c3d"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("c3d")))
+            .collect();
+        names.sort();
+        let mut checked = 0;
+        for path in &names {
+            let Ok(file) = read_c3d(&std::fs::read(path).unwrap()) else { continue };
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            let mut bytes = Vec::new();
+            if let Err(e) = write_c3d(&mut bytes, &file) {
+                // Content our writer cannot hold must be refused by name, not lost silently.
+                println!("{name}: not rewritten: {e}");
+                continue;
+            }
+            let back = read_c3d(&bytes).unwrap_or_else(|e| panic!("{name}: rewrite unreadable: {e}"));
+            // Every group and parameter the writer does not manage, exactly (names, descriptions,
+            // dimensions, values), in file order.
+            // Group order is not kept (the writer's own four come first); parameter order within a
+            // group is.
+            let sorted = |f: &C3dFile| {
+                let mut g = f.groups.clone();
+                g.sort_by_key(|g| g.name.to_ascii_uppercase());
+                g
+            };
+            let (back_groups, file_groups) = (sorted(&back), sorted(&file));
+            let names = |groups: &[C3dGroup]| -> Vec<String> {
+                groups.iter().flat_map(|g| g.parameters.iter().map(move |p| format!("{}:{}", g.name, p.name))).collect()
+            };
+            assert_eq!(names(&back_groups), names(&file_groups), "{name}: parameter names");
+            for (a, b) in back_groups.iter().zip(&file_groups) {
+                assert_eq!((&a.name, &a.description), (&b.name, &b.description), "{name}");
+                for (pa, pb) in a.parameters.iter().zip(&b.parameters) {
+                    assert_eq!(pa, pb, "{name}: {}:{}", a.name, pa.name);
+                }
+            }
+            assert_eq!(back.point_labels, file.point_labels, "{name}");
+            assert_eq!(back.frames.len(), file.frames.len(), "{name}");
+            assert_eq!(back.events, file.events, "{name}: events travel in the EVENT group");
+            let kept: usize = file.groups.iter().map(|g| g.parameters.len()).sum();
+            println!("{name}: {} groups, {kept} parameters kept", file.groups.len());
+            checked += 1;
+        }
+        assert!(checked >= 20, "only {checked} reference files rewritten");
     }
 
     #[test]
