@@ -108,7 +108,7 @@ impl Channel {
     }
 
     /// The axis index (0 = x, 1 = y, 2 = z).
-    fn axis(self) -> usize {
+    pub fn axis(self) -> usize {
         match self {
             Channel::Xposition | Channel::Xrotation => 0,
             Channel::Yposition | Channel::Yrotation => 1,
@@ -638,7 +638,13 @@ pub fn write_bvh<W: Write>(out: W, bvh: &Bvh, decimals: usize) -> io::Result<()>
 
 /// World rotation and translation of every joint at `frame` (see [`joint_world_positions`]).
 fn world_transforms(bvh: &Bvh, frame: usize) -> Vec<(Rotation3<f64>, Vector3<f64>)> {
-    let row: &[f64] = bvh.frames.get(frame).map_or(&[], Vec::as_slice);
+    world_transforms_of_row(bvh, bvh.frames.get(frame).map_or(&[], Vec::as_slice))
+}
+
+/// Forward kinematics of one frame row (channel values in [`Bvh::frames`] layout): each joint's world
+/// rotation and translation, in joint order, with the semantics of [`joint_world_positions`] (missing
+/// values read as 0). Never panics.
+pub fn world_transforms_of_row(bvh: &Bvh, row: &[f64]) -> Vec<(Rotation3<f64>, Vector3<f64>)> {
     let mut world: Vec<(Rotation3<f64>, Vector3<f64>)> = Vec::with_capacity(bvh.joints.len());
     for (i, joint) in bvh.joints.iter().enumerate() {
         let mut t = Vector3::from(joint.offset);

@@ -9,6 +9,7 @@
 //! [`reference_data_dir`] and [`require_reference_data`] find the shared folder of real third-party
 //! test files (`../shared/data`, described in its README) for the tests of this crate and others.
 
+pub mod acclaim_bvh;
 pub mod asf_amc;
 pub mod bvh;
 pub mod c3d;
@@ -79,4 +80,32 @@ impl XorShift {
     pub(crate) fn unit(&mut self) -> f32 {
         (self.next() >> 40) as f32 / (1u64 << 24) as f32
     }
+}
+
+/// A reference BVH file of `../shared/data/bvh/` read, or `None` (said why) when the data is absent.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) fn reference_bvh(name: &str) -> Option<bvh::Bvh> {
+    let dir = require_reference_data()?;
+    Some(bvh::read_bvh(&std::fs::read_to_string(dir.join("bvh").join(name)).unwrap()).unwrap())
+}
+
+/// Every reference BVH file, `(file name, motion)`, sorted by name; empty when the data is absent.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) fn reference_bvhs() -> Vec<(String, bvh::Bvh)> {
+    let Some(dir) = require_reference_data() else { return Vec::new() };
+    let mut paths: Vec<_> = std::fs::read_dir(dir.join("bvh"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "bvh"))
+        .collect();
+    paths.sort();
+    paths
+        .into_iter()
+        .map(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            (name, bvh::read_bvh(&std::fs::read_to_string(&p).unwrap()).unwrap())
+        })
+        .collect()
 }

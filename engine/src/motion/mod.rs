@@ -1,0 +1,20 @@
+//! Motion editing on skeleton motions (the seed's section 6.7): every operation works on a
+//! [`crate::formats::bvh::Bvh`] (ASF/AMC motions are converted to it and back).
+//!
+//! - [`rotation`]: Euler angles in any channel order <-> quaternions, a joint's local rotation read
+//!   from and written to a frame row, forward kinematics of one row.
+//! - [`bands`]: motion signal processing (Bruderlin and Williams): frequency bands with gains.
+//! - [`warp`]: motion warping (Witkin and Popovic): key-frame and time-warp constraints.
+//! - [`metric`]: the point-cloud frame distance with optimal rigid 2D alignment (Kovar and Gleicher).
+//! - [`blend`]: blending and stitching two clips over a window at the least dissimilar point.
+//! - [`graph`]: motion graphs (Kovar, Gleicher and Pighin): build, prune, walk a path.
+//! - [`retarget`]: retargeting to other proportions (Gleicher): a B-spline displacement map that keeps
+//!   foot plants and the floor.
+
+pub mod bands;
+pub mod blend;
+pub mod graph;
+pub mod metric;
+pub mod retarget;
+pub mod rotation;
+pub mod warp;
