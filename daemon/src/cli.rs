@@ -86,12 +86,19 @@ enum MocapCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Convert a motion file by extension (c3d -> trc, c3d -> csv, c3d -> c3d).
+    /// Convert a motion file by extension (c3d -> trc, c3d -> csv, c3d -> c3d; bvh <-> amc/asf: an
+    /// .amc output writes its .asf beside it).
     Convert {
         /// Input file.
         input: PathBuf,
         /// Output file.
         output: PathBuf,
+        /// The skeleton of an .amc input (default: the .asf beside it whose name starts the AMC's).
+        #[arg(long, value_name = "FILE.asf")]
+        asf: Option<PathBuf>,
+        /// Frame rate of an .amc input, Hz (AMC files carry none; default 120, CMU's).
+        #[arg(long, value_name = "HZ")]
+        rate: Option<f64>,
     },
     /// Calibrate: a whole stage from a wand take, one camera from checkerboard photos or known points.
     Calibrate {
@@ -136,6 +143,47 @@ enum MocapCmd {
         /// The skeleton of an AMC file (default: the .asf beside it whose name starts the AMC's).
         #[arg(long, value_name = "FILE.asf")]
         asf: Option<PathBuf>,
+    },
+    /// 3D points from 2D points detected elsewhere (CSV frame,camera,u,v; unlabelled) with any
+    /// calibration mocapd reads; writes CSV frame,x,y,z,residual_px,cameras.
+    Triangulate {
+        /// The calibration (mocapd TOML, aniposelib TOML, OpenCV YAML/XML).
+        #[arg(long, value_name = "FILE")]
+        calibration: PathBuf,
+        /// The 2D points: header frame,camera,u,v (camera = its name in the calibration; pixels as the
+        /// camera produced them, distortion included).
+        #[arg(long, value_name = "FILE.csv")]
+        points2d: PathBuf,
+        /// Output CSV: frame,x,y,z,residual_px,cameras (world units of the calibration).
+        #[arg(long, value_name = "FILE.csv")]
+        out: PathBuf,
+        /// Largest distance between two rays of one point, world units (default: from the stage's
+        /// size and focal lengths, 2 x max-reprojection-px x depth / focal).
+        #[arg(long, value_name = "LENGTH")]
+        max_ray_distance: Option<f64>,
+        /// Largest reprojection error of a ray, pixels (default 1.5).
+        #[arg(long, value_name = "PX")]
+        max_reprojection_px: Option<f64>,
+        /// Fewest rays per point (default 2).
+        #[arg(long, value_name = "N")]
+        min_cameras: Option<usize>,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Edit a skeleton motion (BVH, or ASF/AMC): frequency bands, warping to key frames.
+    Edit {
+        #[command(subcommand)]
+        what: crate::edit::EditCmd,
+    },
+    /// Move a skeleton motion to a character of other proportions, keeping foot plants and the floor.
+    Retarget(crate::retarget::RetargetArgs),
+    /// Blend the end of one clip into the start of another at their least dissimilar point.
+    Blend(crate::graph::BlendArgs),
+    /// Motion graphs: build one from clips, walk it along a path on the floor.
+    Graph {
+        #[command(subcommand)]
+        what: crate::graph::GraphCmd,
     },
     /// Show what a motion file (C3D, BVH, ASF, AMC, TRC) or a take folder holds.
     Inspect {
@@ -479,7 +527,11 @@ pub fn mocap_main() -> ExitCode {
             }
             Err(e) => fail("mocap", 1, e),
         },
-        MocapCmd::Convert { input, output } => match crate::convert::convert(&input, &output) {
+        MocapCmd::Convert { input, output, asf, rate } => match crate::convert::convert_with(
+            &input,
+            &output,
+            crate::convert::ConvertOptions { asf: asf.as_deref(), rate_hz: rate },
+        ) {
             Ok(frames) => {
                 println!("wrote {frames} frames to {}", output.display());
                 ExitCode::SUCCESS
@@ -533,6 +585,55 @@ pub fn mocap_main() -> ExitCode {
                 Err(e) => fail("mocap", 1, e),
             }
         }
+        MocapCmd::Triangulate {
+            calibration,
+            points2d,
+            out,
+            max_ray_distance,
+            max_reprojection_px,
+            min_cameras,
+            json,
+        } => {
+            let options = crate::triangulate::TriangulateOptions { max_ray_distance, max_reprojection_px, min_cameras };
+            let mut last = std::time::Instant::now();
+            let mut progress = |done: usize, total: usize| {
+                if last.elapsed() >= Duration::from_secs(1) {
+                    eprintln!("mocap: triangulate: frame {done} of {total}");
+                    last = std::time::Instant::now();
+                }
+            };
+            match crate::triangulate::triangulate_file(&calibration, &points2d, &out, options, &mut progress) {
+                Ok(report) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+                    } else {
+                        println!(
+                            "{} frames, {} 2D points -> {} 3D points (median residual {:.3} px) in {}",
+                            report.frames,
+                            report.points2d,
+                            report.points3d,
+                            report.median_residual_px,
+                            out.display()
+                        );
+                        for (name, n) in &report.unknown_camera_rows {
+                            println!("  {n} rows of camera `{name}`, which the calibration lacks, were skipped");
+                        }
+                        if report.invalid_rows > 0 {
+                            println!(
+                                "  {} rows with a non-finite or out-of-image pixel were skipped",
+                                report.invalid_rows
+                            );
+                        }
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail("mocap", 1, e),
+            }
+        }
+        MocapCmd::Edit { what } => crate::edit::run(what),
+        MocapCmd::Retarget(args) => crate::retarget::run(args),
+        MocapCmd::Blend(args) => crate::graph::run_blend(args),
+        MocapCmd::Graph { what } => crate::graph::run_graph(what),
         MocapCmd::Inspect { file, json } => match crate::inspect::inspect(&file) {
             Ok(i) => {
                 if json {

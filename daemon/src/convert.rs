@@ -1,7 +1,8 @@
-//! `mocap convert IN OUT`, by extension. Done so far: C3D to TRC (OpenSim), C3D to CSV (wide: one row
-//! per frame, `<label>_x,_y,_z` per marker, in the file's units) and C3D to C3D (any C3D the reader
-//! takes, rewritten as Intel float: the "DEC to Intel" case once the DEC reader lands). Other pairs say
-//! so plainly.
+//! `mocap convert IN OUT`, by extension. C3D to TRC (OpenSim), C3D to CSV (wide: one row per frame,
+//! `<label>_x,_y,_z` per marker, in the file's units) and C3D to C3D (any C3D the reader takes,
+//! rewritten as Intel float: the "DEC to Intel" case once the DEC reader lands); skeleton motions
+//! between BVH and Acclaim ASF/AMC, both ways (an `.amc` output writes its `.asf` beside it; see
+//! [`crate::motion_io`]). Other pairs say so plainly.
 
 use std::path::Path;
 
@@ -29,7 +30,7 @@ pub enum ConvertError {
         detail: String,
     },
     /// The pair of formats is not converted (yet).
-    #[error("converting .{from} to .{to} is not supported (supported: c3d -> trc, c3d -> csv, c3d -> c3d)")]
+    #[error("converting .{from} to .{to} is not supported (supported: c3d -> trc, c3d -> csv, c3d -> c3d, and between bvh, amc (+ asf) and asf)")]
     Unsupported {
         /// Input extension.
         from: String,
@@ -42,8 +43,22 @@ fn ext(p: &Path) -> String {
     p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).unwrap_or_default()
 }
 
+/// Options of `mocap convert`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConvertOptions<'a> {
+    /// The skeleton of an AMC input (default: the `.asf` beside it).
+    pub asf: Option<&'a Path>,
+    /// The frame rate of an AMC input (default 120 Hz, CMU's).
+    pub rate_hz: Option<f64>,
+}
+
 /// Convert `input` to `output`; returns the number of frames written.
 pub fn convert(input: &Path, output: &Path) -> Result<usize, ConvertError> {
+    convert_with(input, output, ConvertOptions::default())
+}
+
+/// [`convert`] with options.
+pub fn convert_with(input: &Path, output: &Path, options: ConvertOptions<'_>) -> Result<usize, ConvertError> {
     let (from, to) = (ext(input), ext(output));
     let read_err = |detail: String| ConvertError::Read { path: input.display().to_string(), detail };
     let write_err = |detail: String| ConvertError::Write { path: output.display().to_string(), detail };
@@ -94,6 +109,11 @@ pub fn convert(input: &Path, output: &Path) -> Result<usize, ConvertError> {
             std::fs::write(&tmp, &out).map_err(|e| write_err(e.to_string()))?;
             std::fs::rename(&tmp, output).map_err(|e| write_err(e.to_string()))?;
             Ok(file.frames.len())
+        }
+        ("bvh" | "amc" | "asf", "bvh" | "amc" | "asf") => {
+            let bvh = crate::motion_io::read_motion_with(input, options.asf, options.rate_hz).map_err(read_err)?;
+            crate::motion_io::write_motion(output, &bvh).map_err(write_err)?;
+            Ok(bvh.frames.len())
         }
         _ => Err(ConvertError::Unsupported { from, to }),
     }

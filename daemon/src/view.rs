@@ -174,28 +174,9 @@ pub fn load(path: &Path, asf: Option<&Path>) -> Result<Motion, ViewError> {
     }
 }
 
-/// The `.asf` beside an `.amc` whose file name is the longest prefix of the AMC's.
+/// The `.asf` beside an `.amc` (see [`crate::motion_io::find_asf`]).
 fn find_asf(amc: &Path) -> Result<PathBuf, ViewError> {
-    let dir = amc.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let stem = amc.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
-    let mut best: Option<(usize, PathBuf)> = None;
-    if let Ok(entries) = std::fs::read_dir(dir) {
-        for e in entries.flatten() {
-            let p = e.path();
-            if p.extension().and_then(|x| x.to_str()).is_some_and(|x| x.eq_ignore_ascii_case("asf")) {
-                let s = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
-                if stem.starts_with(&s) && best.as_ref().is_none_or(|(n, _)| s.len() > *n) {
-                    best = Some((s.len(), p));
-                }
-            }
-        }
-    }
-    best.map(|(_, p)| p).ok_or_else(|| {
-        ViewError::Input(format!(
-            "{}: no .asf skeleton beside it whose name starts its name: give --asf FILE",
-            amc.display()
-        ))
-    })
+    crate::motion_io::find_asf(amc).map_err(ViewError::Input)
 }
 
 /// Parse `A:B` (frame indices from 0, B exclusive; either side may be empty).

@@ -99,14 +99,13 @@ fn inspect_json_keys_and_values() {
     assert_eq!(v["labels"][0], "RFT1");
     assert!((v["rate_hz"].as_f64().unwrap() - 50.0).abs() < 1e-9);
     assert!((v["analog_rate_hz"].as_f64().unwrap() - 200.0).abs() < 1e-9);
-    // A file the reader does not handle yet is one clear line, not a panic.
-    let out = Command::new(env!("CARGO_BIN_EXE_mocap"))
-        .args(["inspect"])
-        .arg(data.join("c3d/sample01_Eb015si.c3d"))
-        .output()
-        .unwrap();
+    // A file that is not C3D is one clear line, not a panic.
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.c3d");
+    std::fs::write(&junk, vec![7u8; 2000]).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_mocap")).args(["inspect"]).arg(&junk).output().unwrap();
     let line = one_error_line(&out);
-    assert!(line.contains("MIPS"), "{line}");
+    assert!(line.contains("junk.c3d"), "{line}");
 }
 
 /// `mocap inspect --json` on the skeleton formats: frames, rate and joints as the files' headers say.
@@ -559,4 +558,143 @@ fn inspect_calibration_files() {
     assert_eq!(v["calibration_format"], "anipose");
     assert_eq!(v["cameras"].as_array().unwrap().len(), 12);
     assert_eq!(v["cameras"][0]["name"], "10");
+}
+
+#[test]
+fn convert_between_bvh_and_asf_amc_and_refuse_what_cannot_be() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let mocap = || Command::new(env!("CARGO_BIN_EXE_mocap"));
+    let dir = tempfile::tempdir().unwrap();
+    // AMC -> BVH with the ASF found beside it (02.asf-style prefix: cmu_02.asf starts cmu_02_01).
+    let bvh = dir.path().join("walk.bvh");
+    let out = mocap().arg("convert").arg(data.join("asf-amc/cmu_02_01.amc")).arg(&bvh).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // 343 frame blocks in the file (the data README says 342; the file numbers its frames 1..=343).
+    assert!(String::from_utf8_lossy(&out.stdout).contains("343 frames"), "{}", String::from_utf8_lossy(&out.stdout));
+    // The BVH's rate follows --rate.
+    let slow = dir.path().join("slow.bvh");
+    let out = mocap()
+        .arg("convert")
+        .arg(data.join("asf-amc/cmu_02_01.amc"))
+        .arg(&slow)
+        .args(["--rate", "60"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = std::fs::read_to_string(&slow).unwrap();
+    let frame_time: f64 = text.lines().find_map(|l| l.strip_prefix("Frame Time:")).unwrap().trim().parse().unwrap();
+    assert!((frame_time - 1.0 / 60.0).abs() < 1e-12, "60 Hz frame time, got {frame_time}");
+    // BVH -> AMC writes the ASF beside it; inspect reads both.
+    let amc = dir.path().join("walk_back.amc");
+    let out = mocap().arg("convert").arg(data.join("bvh/cmu_131_01.bvh")).arg(&amc).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = mocap().arg("inspect").arg(&amc).arg("--json").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["format"], "amc");
+    assert_eq!(v["frames"], 994);
+    let out = mocap().arg("inspect").arg(amc.with_extension("asf")).arg("--json").output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["format"], "asf");
+    // An AMC with no skeleton beside it, a bad rate, an unsupported pair: one line each.
+    let lone = dir.path().join("zzz.amc");
+    std::fs::copy(data.join("asf-amc/cmu_02_01.amc"), &lone).unwrap();
+    let line = one_error_line(&mocap().arg("convert").arg(&lone).arg(dir.path().join("x.bvh")).output().unwrap());
+    assert!(line.contains("--asf"), "{line}");
+    let line = one_error_line(
+        &mocap()
+            .arg("convert")
+            .arg(data.join("asf-amc/cmu_02_01.amc"))
+            .arg(dir.path().join("x.bvh"))
+            .arg("--rate=-3")
+            .output()
+            .unwrap(),
+    );
+    assert!(line.contains("rate"), "{line}");
+    let line = one_error_line(&mocap().arg("convert").arg(&bvh).arg(dir.path().join("x.trc")).output().unwrap());
+    assert!(line.contains("not supported"), "{line}");
+}
+
+#[test]
+fn triangulate_counts_bad_rows_and_refuses_bad_files() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let cal = data.join("calib/aniposelib_mouse-outdoor_12cam/calibration_right_4_10_2026_adjusted.toml");
+    let mocap = || Command::new(env!("CARGO_BIN_EXE_mocap"));
+    let dir = tempfile::tempdir().unwrap();
+    let run = |csv: &str| {
+        let p = dir.path().join("p2d.csv");
+        std::fs::write(&p, csv).unwrap();
+        mocap()
+            .arg("triangulate")
+            .arg("--calibration")
+            .arg(&cal)
+            .arg("--points2d")
+            .arg(&p)
+            .arg("--out")
+            .arg(dir.path().join("out.csv"))
+            .arg("--json")
+            .output()
+            .unwrap()
+    };
+    // A camera the calibration lacks, NaN, an empty field and pixels outside the 640x512 image: counted,
+    // the run succeeds, and an empty frame gives no points.
+    let out =
+        run("frame,camera,u,v\n0,nope,1,2\n0,nope,3,4\n0,10,nan,5\n0,11,,5\n1,12,-10,5\n1,13,100,900\n2,10,320,256\n");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["unknown_camera_rows"]["nope"], 2);
+    assert_eq!(v["invalid_rows"], 4);
+    assert_eq!(v["points2d"], 7);
+    assert_eq!(v["points3d"], 0);
+    assert_eq!(v["unused_2d"], 1);
+    let text = std::fs::read_to_string(dir.path().join("out.csv")).unwrap();
+    assert_eq!(text, "frame,x,y,z,residual_px,cameras\n");
+    // Bad header, bad number, bad frame, wrong field count: one line naming the line.
+    for (csv, want) in [
+        ("frame,cam,u,v\n", "header"),
+        ("frame,camera,u,v\n0,10,1,x\n", "line 2"),
+        ("frame,camera,u,v\n0,10,1,2\nzz,10,1,2\n", "line 3"),
+        ("frame,camera,u,v\n0,10,1\n", "4 fields"),
+        ("", "empty"),
+    ] {
+        let line = one_error_line(&run(csv));
+        assert!(line.contains(want), "{csv:?}: {line}");
+    }
+    // A missing calibration.
+    let line = one_error_line(
+        &mocap()
+            .args(["triangulate", "--calibration", "/nonexistent/cal.toml", "--points2d", "x.csv", "--out", "y.csv"])
+            .output()
+            .unwrap(),
+    );
+    assert!(line.contains("/nonexistent/cal.toml"), "{line}");
+}
+
+#[test]
+#[allow(clippy::float_cmp)] // the converted points must be the Intel twin's bit for bit
+fn convert_dec_and_mips_c3d_to_intel() {
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let mocap = || Command::new(env!("CARGO_BIN_EXE_mocap"));
+    let dir = tempfile::tempdir().unwrap();
+    let intel =
+        mocap_engine::formats::c3d::read_c3d(&std::fs::read(data.join("c3d/sample01_Eb015pr.c3d")).unwrap()).unwrap();
+    for (name, processor) in [("sample01_Eb015vr.c3d", "dec"), ("sample01_Eb015sr.c3d", "mips")] {
+        let out = mocap().arg("inspect").arg(data.join("c3d").join(name)).arg("--json").output().unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["processor"], processor, "{name}");
+        let converted = dir.path().join(format!("{name}.intel.c3d"));
+        let out = mocap().arg("convert").arg(data.join("c3d").join(name)).arg(&converted).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let back = mocap_engine::formats::c3d::read_c3d(&std::fs::read(&converted).unwrap()).unwrap();
+        assert_eq!(back.processor, mocap_engine::formats::c3d::Processor::Intel);
+        // The Intel twin's points, through our writer (float points; residuals on the writer's step).
+        assert_eq!(back.frames.len(), intel.frames.len());
+        for (a, b) in back.frames.iter().flatten().zip(intel.frames.iter().flatten()) {
+            match (a, b) {
+                (Some(a), Some(b)) => assert_eq!(a.xyz, b.xyz, "{name}"),
+                (None, None) => {}
+                _ => panic!("{name}: validity differs"),
+            }
+        }
+    }
 }

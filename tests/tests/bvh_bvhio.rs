@@ -111,3 +111,81 @@ fn reference_files_through_bvhio() {
         );
     }
 }
+
+/// `mocap convert X.amc X.bvh` on the three CMU pairs: bvhio opens the BVH, and its joint positions are
+/// our ASF forward kinematics' bone starts (tolerance 1e-4 of the extent, as above: bvhio is single
+/// precision, the BVH has 6 decimals). Then `mocap convert X.bvh Y.amc` writes the pair back (Y.asf
+/// beside it), whose forward kinematics puts every bone end where the original's is, within 1e-6 of
+/// the longest bone (the bound: 6 written decimals of degrees and lengths).
+#[test]
+fn amc_converted_to_bvh_through_bvhio_and_back() {
+    use mocap_engine::formats::acclaim_bvh::asf_points_of_bvh;
+    use mocap_engine::formats::asf_amc::{bone_world_positions_with, read_amc, read_asf};
+    let Some(data) = require_reference_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    for (asf_name, amc_name) in
+        [("cmu_02.asf", "cmu_02_01.amc"), ("pirouette.asf", "pirouette.amc"), ("charleston.asf", "charleston1.amc")]
+    {
+        let asf_path = data.join("asf-amc").join(asf_name);
+        let amc_path = data.join("asf-amc").join(amc_name);
+        let asf = read_asf(&std::fs::read_to_string(&asf_path).unwrap()).unwrap();
+        let amc = read_amc(&std::fs::read_to_string(&amc_path).unwrap()).unwrap();
+        let out = dir.path().join(format!("{amc_name}.bvh"));
+        let status = Command::new(mocap_tests::binary("mocap"))
+            .arg("convert")
+            .arg(&amc_path)
+            .arg(&out)
+            .arg("--asf")
+            .arg(&asf_path)
+            .status()
+            .unwrap();
+        assert!(status.success(), "mocap convert {amc_name}");
+        let bvh = read_bvh(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(bvh.frames.len(), amc.frames.len());
+        assert!((bvh.frame_time_s - 1.0 / 120.0).abs() < 1e-6, "CMU's 120 Hz by default");
+        let n = amc.frames.len();
+        let frames = [0, n / 2, n - 1];
+        let map = asf_points_of_bvh(&asf, &bvh);
+        if let Some(got) = bvhio(&out, &frames) {
+            for &f in &frames {
+                let ours = bone_world_positions_with(&asf, &amc.frames[f], amc.degrees);
+                let theirs: Vec<[f64; 3]> =
+                    got["positions"][f.to_string()].as_array().unwrap().iter().map(vec3).collect();
+                assert_eq!(theirs.len(), bvh.joints.len());
+                let extent = ours.iter().flatten().fold(1.0f64, |m, v| m.max(v.abs()));
+                for (j, b) in theirs.iter().enumerate() {
+                    let a = ours[map[j]];
+                    for k in 0..3 {
+                        assert!(
+                            (a[k] - b[k]).abs() <= 1e-4 * extent,
+                            "{amc_name} frame {f} joint {}: ASF {a:?}, bvhio {b:?}",
+                            bvh.joints[j].name
+                        );
+                    }
+                }
+            }
+        }
+        // And back to ASF/AMC.
+        let back = dir.path().join(format!("back_{amc_name}"));
+        let status = Command::new(mocap_tests::binary("mocap")).arg("convert").arg(&out).arg(&back).status().unwrap();
+        assert!(status.success(), "mocap convert back {amc_name}");
+        let asf2 = read_asf(&std::fs::read_to_string(back.with_extension("asf")).unwrap()).unwrap();
+        let amc2 = read_amc(&std::fs::read_to_string(&back).unwrap()).unwrap();
+        let longest = asf.bones.iter().map(|b| b.length).fold(0.0, f64::max);
+        let mut worst = 0.0f64;
+        for (a, b) in amc.frames.iter().zip(&amc2.frames) {
+            let pa = bone_world_positions_with(&asf, a, amc.degrees);
+            let pb = bone_world_positions_with(&asf2, b, amc2.degrees);
+            for (i, bone) in asf.bones.iter().enumerate() {
+                let k = asf2.bone_index(&bone.name).unwrap();
+                let d = (0..3).map(|c| (pa[i + 1][c] - pb[k + 1][c]).powi(2)).sum::<f64>().sqrt();
+                worst = worst.max(d);
+            }
+        }
+        assert!(worst <= 1e-6 * longest, "{amc_name}: ASF -> BVH -> ASF moved a bone end by {worst}");
+        println!(
+            "{amc_name}: ASF -> BVH (bvhio agrees) -> ASF: worst bone end {:.2e} of the longest bone",
+            worst / longest
+        );
+    }
+}
