@@ -55,8 +55,8 @@ fn bvhio_opens(path: &Path, b: &Bvh) {
 }
 
 /// The seam test over `seam` (output frames): every point's frame-to-frame velocity change
-/// there is at most the largest frame-to-frame change of that point in the source clips. Also returns
-/// the stricter ratio against the clips' own largest velocity change (printed, not the criterion).
+/// there against (lax) the largest frame-to-frame position step of that point in the source clips and
+/// (strict) the largest frame-to-frame velocity change of that point in the source clips.
 fn seam_ratios(out: &Bvh, seam: std::ops::Range<usize>, sources: &[&Bvh]) -> (f64, f64) {
     let mut step = max_frame_step(sources[0]);
     let mut accel = max_velocity_change(sources[0]);
@@ -64,7 +64,15 @@ fn seam_ratios(out: &Bvh, seam: std::ops::Range<usize>, sources: &[&Bvh]) -> (f6
         step = max_limits(&step, &max_frame_step(s));
         accel = max_limits(&accel, &max_velocity_change(s));
     }
-    (check_seam(out, seam.clone(), &step).worst_ratio, check_seam(out, seam, &accel).worst_ratio)
+    let strict = check_seam(out, seam.clone(), &accel);
+    println!(
+        "  seam {seam:?}: strict worst {:.4} (ratio - 1 = {:.2e}) at {} frame {}",
+        strict.worst_ratio,
+        strict.worst_ratio - 1.0,
+        strict.worst_point,
+        strict.worst_frame
+    );
+    (check_seam(out, seam, &step).worst_ratio, strict.worst_ratio)
 }
 
 #[test]
@@ -100,7 +108,11 @@ fn blend_with_a_time_shifted_moved_copy_is_exact() {
 fn blend_seams_are_continuous_on_reference_clips() {
     let dir = tempfile::tempdir().unwrap();
     for (name, a_range, b_range, k) in
-        [("cmu_131_01.bvh", 0..560, 600..994, 40), ("bandai1_walk_normal_001.bvh", 0..110, 125..195, 10)]
+        // Windows: CMU 40 frames (1/3 s at 120 fps); Bandai 15 frames (1/2 s at 30 fps). At 10 Bandai
+        // frames the blend's own acceleration (the weight's second difference times the aligned
+        // clips' difference, plus twice its slope times their velocity difference) adds up to 7 % to
+        // the clips' largest velocity change; at 15 it stays within it.
+        [("cmu_131_01.bvh", 0..560, 600..994, 40), ("bandai1_walk_normal_001.bvh", 0..110, 125..195, 15)]
     {
         let Some(clip) = reference(name) else { return };
         let a = variants::split(&clip, a_range);
@@ -117,6 +129,12 @@ fn blend_seams_are_continuous_on_reference_clips() {
                 out.report.a_frame, out.report.b_frame, out.report.point_cloud_rms, out.report.dof_distance
             );
             assert!(ratio <= 1.0, "{name} {metric:?}: velocity discontinuity {ratio} of the clips' largest step");
+            // The criterion: no velocity change at the seam larger than the clips' own largest
+            // frame-to-frame velocity change, per point. The convex part of the blend ((1 - w) A'' +
+            // w B'') is within it by construction; what the blend adds must keep it there. 1e-9 of
+            // slack only for rounding: the frames after the seam are B's, rewritten by the Euler
+            // continuity pass (1e-13 relative round trips), and B's own largest change can be there.
+            assert!(strict <= 1.0 + 1e-9, "{name} {metric:?}: seam velocity change {strict} of the clips' largest");
             assert_eq!(out.motion.frames.len(), out.report.a_frame + k + (b.frames.len() - out.report.b_frame - 1));
             let path = dir.path().join(format!("blend_{metric:?}_{name}"));
             write(&out.motion, &path);
@@ -176,7 +194,9 @@ fn fast_build_finds_every_minimum_of_the_full_matrix() {
 fn graph_walk_follows_a_path_with_continuous_transitions() {
     let Some(walk_clip) = reference("bandai1_walk_normal_001.bvh") else { return };
     let clips = bandai_variants(&walk_clip);
-    let graph = build_graph(&clips, &[], &GraphOptions::new(10, 3.0), &mut |_| {}).unwrap();
+    // A 15-frame (1/2 s) blend window, as in the Bandai blend test above: at 10 frames the strict
+    // seam ratio below reaches 1.21.
+    let graph = build_graph(&clips, &[], &GraphOptions::new(15, 3.0), &mut |_| {}).unwrap();
     println!("{:?}", graph.stats);
     assert!(graph.stats.transition_edges > 0);
     // 4 m straight, a 90-degree arc of radius 4 m, 3 m straight (cm).
@@ -205,6 +225,9 @@ fn graph_walk_follows_a_path_with_continuous_transitions() {
     }
     println!("seams: worst velocity change / largest step {:.3}, / largest velocity change {:.3}", worst.0, worst.1);
     assert!(worst.0 <= 1.0, "a transition with a velocity discontinuity: {}", worst.0);
+    // The criterion, as in the blend test (1e-9 for rounding: the walk's clip frames are moved
+    // on the floor, the sources are not).
+    assert!(worst.1 <= 1.0 + 1e-9, "a transition with a velocity change {} of the clips' largest", worst.1);
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("walk.bvh");
     write(&w.motion, &out);
