@@ -36,7 +36,7 @@ pub struct BlendArgs {
     pub b: PathBuf,
     /// Output motion.
     pub output: PathBuf,
-    /// Blend window, frames (default: a third of a second of the clips' frames).
+    /// Blend window, frames (default: a third of a second of the clips' frames, at least 15).
     #[arg(long, value_name = "FRAMES")]
     pub window: Option<usize>,
     /// Which dissimilarity picks the transition point.
@@ -65,7 +65,7 @@ pub enum GraphCmd {
         /// skeleton's height in its first frame).
         #[arg(long, value_name = "DISTANCE")]
         threshold: Option<f64>,
-        /// Window (and blend) length, frames (default: a third of a second).
+        /// Window (and blend) length, frames (default: a third of a second, at least 15).
         #[arg(long, value_name = "FRAMES")]
         window: Option<usize>,
         /// Coarse grid step, frames (default: window / 5).
@@ -104,9 +104,15 @@ fn fail(msg: impl std::fmt::Display) -> ExitCode {
     ExitCode::from(1)
 }
 
-/// A third of a second of frames (Kovar and Gleicher's transition length), at least 2.
+/// Fewest frames a default window has: at 30 Hz a third of a second is 10 frames, too few for the
+/// blend weight to smooth a seam (the Bandai walk's worst joint changes velocity at the seam by 1.07
+/// times its own largest change in the clip with 10 frames, 1.00 with 15).
+const MIN_DEFAULT_WINDOW: f64 = 15.0;
+
+/// A third of a second of frames (Kovar and Gleicher's transition length), at least
+/// [`MIN_DEFAULT_WINDOW`].
 fn default_window(bvh: &Bvh) -> usize {
-    ((1.0 / 3.0) / bvh.frame_time_s.max(1e-6)).round().max(2.0) as usize
+    ((1.0 / 3.0) / bvh.frame_time_s.max(1e-6)).round().max(MIN_DEFAULT_WINDOW) as usize
 }
 
 fn print_json(value: &serde_json::Value) {
