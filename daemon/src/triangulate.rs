@@ -69,17 +69,7 @@ pub fn default_ray_distance(cameras: &[CameraModel], max_reprojection_px: f64) -
     if cameras.len() < 2 {
         return fallback;
     }
-    // Least-squares point nearest every optical axis: sum (I - d d^T) (p - c) = 0.
-    let mut a = Matrix3::zeros();
-    let mut b = Vector3::zeros();
-    for cam in cameras {
-        let c = cam.center().coords;
-        let d = cam.camera_from_world.inverse().0.rotation * Vector3::z();
-        let m = Matrix3::identity() - d * d.transpose();
-        a += m;
-        b += m * c;
-    }
-    let Some(centre) = a.try_inverse().map(|inv| Point3::from(inv * b)) else { return fallback };
+    let Some(centre) = stage_centre(cameras) else { return fallback };
     let mut depths: Vec<f64> = cameras.iter().map(|c| (c.center() - centre).norm()).collect();
     let mut focals: Vec<f64> = cameras.iter().map(|c| 0.5 * (c.intrinsics.fx + c.intrinsics.fy)).collect();
     let (depth, focal) = (median(&mut depths), median(&mut focals));
@@ -89,6 +79,20 @@ pub fn default_ray_distance(cameras: &[CameraModel], max_reprojection_px: f64) -
     } else {
         fallback
     }
+}
+
+/// The point the cameras look at: the least-squares point nearest every optical axis
+/// (`sum (I - d d^T) (p - c) = 0`); `None` when the axes are all parallel.
+pub fn stage_centre(cameras: &[CameraModel]) -> Option<Point3<f64>> {
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for cam in cameras {
+        let d = cam.camera_from_world.inverse().0.rotation * Vector3::z();
+        let m = Matrix3::identity() - d * d.transpose();
+        a += m;
+        b += m * cam.center().coords;
+    }
+    a.try_inverse().map(|inv| Point3::from(inv * b))
 }
 
 fn median(v: &mut [f64]) -> f64 {

@@ -14,7 +14,7 @@ use std::process::Command;
 use mocap_engine::calib::anipose::parse_calibration_toml;
 use mocap_engine::formats::require_reference_data;
 use mocap_tests::{binary, python_script, reference_python};
-use nalgebra::{Matrix3, Point3, Vector3};
+use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use serde_json::Value;
 
@@ -45,17 +45,9 @@ fn run(noise_px: f64, tolerance: f64, seed: u64) -> Option<Outcome> {
     let python = reference_python("cv2")?;
     let cal_path = data.join("calib/aniposelib_mouse-outdoor_12cam/calibration_right_4_10_2026_adjusted.toml");
     let cal = parse_calibration_toml(&std::fs::read_to_string(&cal_path).unwrap()).unwrap();
-    // The volume the cameras look at: the point nearest every optical axis; markers within a third of
-    // the median camera distance of it.
-    let mut a = Matrix3::zeros();
-    let mut b = Vector3::zeros();
-    for cam in &cal.cameras {
-        let d = cam.camera_from_world.inverse().0.rotation * Vector3::z();
-        let m = Matrix3::identity() - d * d.transpose();
-        a += m;
-        b += m * cam.center().coords;
-    }
-    let centre = Point3::from(a.try_inverse().unwrap() * b);
+    // The volume the cameras look at: the point nearest every optical axis; markers within
+    // RADIUS_OF_MEDIAN_DISTANCE of the median camera distance of it.
+    let centre = mocapd::triangulate::stage_centre(&cal.cameras).unwrap();
     let mut dists: Vec<f64> = cal.cameras.iter().map(|c| (c.center() - centre).norm()).collect();
     dists.sort_by(f64::total_cmp);
     let radius = dists[dists.len() / 2] * RADIUS_OF_MEDIAN_DISTANCE;

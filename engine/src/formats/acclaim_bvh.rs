@@ -7,9 +7,9 @@
 
 use std::collections::{HashMap, HashSet};
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
-use super::asf_amc::{Amc, AmcFrame, Asf, AsfBone, AsfRoot, AsfUnits, Dof};
+use super::asf_amc::{euler as axis_rotation, motion, Amc, AmcFrame, Asf, AsfBone, AsfRoot, AsfUnits, Dof};
 use super::bvh::{Bvh, BvhJoint, Channel};
 use crate::motion::rotation::quat_to_euler;
 
@@ -31,28 +31,6 @@ pub enum AcclaimBvhError {
 }
 
 const TO_RAD: f64 = std::f64::consts::PI / 180.0;
-
-fn axis_of(c: char) -> usize {
-    match c.to_ascii_uppercase() {
-        'X' => 0,
-        'Y' => 1,
-        _ => 2,
-    }
-}
-
-fn rot(axis: usize, radians: f64) -> Matrix3<f64> {
-    let unit = match axis {
-        0 => Vector3::x_axis(),
-        1 => Vector3::y_axis(),
-        _ => Vector3::z_axis(),
-    };
-    *Rotation3::from_axis_angle(&unit, radians).matrix()
-}
-
-/// The Acclaim `axis` rotation `C` (angles applied in `order`, first letter first).
-fn axis_rotation(angles: [f64; 3], order: &str, to_rad: f64) -> Matrix3<f64> {
-    order.chars().fold(Matrix3::identity(), |m, c| rot(axis_of(c), angles[axis_of(c)] * to_rad) * m)
-}
 
 fn rotation_axis(d: Dof) -> Option<usize> {
     match d {
@@ -137,9 +115,15 @@ pub fn asf_amc_to_bvh(asf: &Asf, amc: &Amc, frame_time_s: f64) -> Result<Bvh, Ac
         end_site: None,
         channel_offset: 0,
     }];
-    // Bones, depth first, each remembering its bone index and rotation map.
-    let mut bone_of_joint: Vec<Option<usize>> = vec![None];
-    let mut maps: Vec<RotationMap> = vec![root_map];
+    // Bones, depth first, each remembering where its frame values come from.
+    let mut sources: Vec<JointSource> = vec![JointSource {
+        amc_name: "root",
+        dofs: &asf.root.order,
+        c: c_root,
+        rest: Vector3::from(asf.root.position),
+        is_root: true,
+        map: root_map,
+    }];
     let mut stack: Vec<(usize, usize)> = root_children.iter().rev().map(|&b| (b, 0)).collect();
     let mut used: HashSet<String> = HashSet::from(["root".to_string()]);
     while let Some((b, parent_joint)) = stack.pop() {
@@ -166,8 +150,14 @@ pub fn asf_amc_to_bvh(asf: &Asf, amc: &Amc, frame_time_s: f64) -> Result<Bvh, Ac
             end_site,
             channel_offset: 0,
         });
-        bone_of_joint.push(Some(b));
-        maps.push(map);
+        sources.push(JointSource {
+            amc_name: &bone.name,
+            dofs: &bone.dofs,
+            c,
+            rest: parent_vector,
+            is_root: false,
+            map,
+        });
         stack.extend(children[b].iter().rev().map(|&c| (c, me)));
     }
     let mut offset = 0;
@@ -181,51 +171,29 @@ pub fn asf_amc_to_bvh(asf: &Asf, amc: &Amc, frame_time_s: f64) -> Result<Bvh, Ac
     let mut previous: Vec<f64> = vec![0.0; offset];
     for f in &amc.frames {
         let mut row = vec![0.0; offset];
-        for (j, joint) in bvh.joints.iter().enumerate() {
-            let (dofs, c, values, rest): (&[Dof], Matrix3<f64>, &[f64], Vector3<f64>) = match bone_of_joint[j] {
-                None => (&asf.root.order, c_root, f.get("root").unwrap_or(&[]), Vector3::from(asf.root.position)),
-                Some(b) => {
-                    let bone = &asf.bones[b];
-                    let parent_vector = bone.parent.filter(|&p| p < n).map_or(Vector3::zeros(), vector);
-                    (
-                        &bone.dofs,
-                        axis_rotation(bone.axis, &bone.axis_order, asf_rad),
-                        f.get(&bone.name).unwrap_or(&[]),
-                        parent_vector,
-                    )
-                }
-            };
+        for (joint, src) in bvh.joints.iter().zip(&sources) {
+            let values = f.get(src.amc_name).unwrap_or(&[]);
+            let (m, t, set, _) = motion(src.dofs, values, amc_rad);
             let mut col = joint.channel_offset;
-            let has_t = dofs.iter().any(|d| translation_axis(*d).is_some());
-            if has_t {
-                let mut t = Vector3::zeros();
-                let mut set = [false; 3];
-                for (d, v) in dofs.iter().zip(values) {
-                    if let Some(k) = translation_axis(*d) {
-                        t[k] += v;
-                        set[k] = true;
-                    }
-                }
-                let p = if bone_of_joint[j].is_none() {
+            if src.dofs.iter().any(|d| translation_axis(*d).is_some()) {
+                let p = if src.is_root {
                     // The root: translation replaces the rest position where it has a dof.
-                    Vector3::from_fn(|k, _| if set[k] { t[k] } else { rest[k] })
+                    Vector3::from_fn(|k, _| if set[k] { t[k] } else { src.rest[k] })
                 } else {
-                    rest + c * t
+                    src.rest + src.c * t
                 };
                 row[col..col + 3].copy_from_slice(p.as_slice());
                 col += 3;
             }
-            let rot_values: Vec<(usize, f64)> =
-                dofs.iter().zip(values).filter_map(|(d, v)| rotation_axis(*d).map(|a| (a, *v))).collect();
-            match &maps[j] {
+            match &src.map {
                 RotationMap::None => {}
                 RotationMap::Exact => {
-                    for (k, (_, v)) in rot_values.iter().rev().enumerate() {
+                    let rotations = src.dofs.iter().zip(values).filter(|(d, _)| rotation_axis(**d).is_some());
+                    for (k, (_, v)) in rotations.rev().enumerate() {
                         row[col + k] = v * amc_rad / TO_RAD;
                     }
                 }
                 RotationMap::Conjugated(c) => {
-                    let m = rot_values.iter().fold(Matrix3::identity(), |m, &(a, v)| rot(a, v * amc_rad) * m);
                     let q = UnitQuaternion::from_matrix(&(c * m * c.transpose()));
                     let near = [previous[col], previous[col + 1], previous[col + 2]];
                     let zyx = quat_to_euler([2, 1, 0], &q, near);
@@ -237,6 +205,22 @@ pub fn asf_amc_to_bvh(asf: &Asf, amc: &Amc, frame_time_s: f64) -> Result<Bvh, Ac
         bvh.frames.push(row);
     }
     Ok(bvh)
+}
+
+/// Where one BVH joint of [`asf_amc_to_bvh`] takes its values from, fixed for the whole motion.
+struct JointSource<'a> {
+    /// The AMC line's name (`root` or the bone's).
+    amc_name: &'a str,
+    /// The root's or bone's dofs, in AMC value order.
+    dofs: &'a [Dof],
+    /// The bone's `axis` rotation `C`.
+    c: Matrix3<f64>,
+    /// The rest position (root) or the parent bone's vector (a bone).
+    rest: Vector3<f64>,
+    /// Whether this is the root, whose translation replaces its position.
+    is_root: bool,
+    /// How its rotation becomes channels.
+    map: RotationMap,
 }
 
 fn rotation_map(rot_dofs: &[Dof], c: &Matrix3<f64>) -> RotationMap {

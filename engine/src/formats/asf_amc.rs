@@ -726,7 +726,7 @@ pub fn validate_amc(asf: &Asf, amc: &Amc) -> Result<(), AsfError> {
     Ok(())
 }
 
-fn axis_rotation(axis: char, angle: f64) -> Matrix3<f64> {
+pub(crate) fn axis_rotation(axis: char, angle: f64) -> Matrix3<f64> {
     let unit = match axis {
         'X' => Vector3::x_axis(),
         'Y' => Vector3::y_axis(),
@@ -737,7 +737,7 @@ fn axis_rotation(axis: char, angle: f64) -> Matrix3<f64> {
 
 /// Rotation for Euler angles `a` (x, y, z) applied in `order` (first letter first):
 /// for "XYZ" that is `Rz * Ry * Rx` on column vectors.
-fn euler(a: [f64; 3], order: &str, to_rad: f64) -> Matrix3<f64> {
+pub(crate) fn euler(a: [f64; 3], order: &str, to_rad: f64) -> Matrix3<f64> {
     let mut m = Matrix3::identity();
     for c in order.chars() {
         let angle = match c {
@@ -753,7 +753,7 @@ fn euler(a: [f64; 3], order: &str, to_rad: f64) -> Matrix3<f64> {
 
 /// Motion from dof values: rotations composed in dof order (first dof applied first), translation
 /// summed, length change summed. Missing values count as 0.
-fn motion(dofs: &[Dof], values: &[f64], to_rad: f64) -> (Matrix3<f64>, Vector3<f64>, [bool; 3], f64) {
+pub(crate) fn motion(dofs: &[Dof], values: &[f64], to_rad: f64) -> (Matrix3<f64>, Vector3<f64>, [bool; 3], f64) {
     let mut m = Matrix3::identity();
     let mut t = Vector3::zeros();
     let mut has_t = [false; 3];

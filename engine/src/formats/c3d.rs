@@ -1957,13 +1957,10 @@ mod tests {
 
     #[test]
     fn formats_c3d_round_trip_keeps_every_parameter_group_of_the_reference_files() {
-        let Some(dir) = crate::formats::require_reference_data() else { return };
-        let mut names: Vec<PathBuf> = std::fs::read_dir(dir.join("c3d"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("c3d")))
-            .collect();
-        names.sort();
+        let names = crate::formats::reference_paths("c3d", "c3d");
+        if names.is_empty() {
+            return;
+        }
         let mut checked = 0;
         for path in &names {
             let Ok(file) = read_c3d(&std::fs::read(path).unwrap()) else { continue };
@@ -2007,13 +2004,10 @@ mod tests {
 
     #[test]
     fn formats_c3d_reads_every_reference_file_without_panicking() {
-        let Some(dir) = crate::formats::require_reference_data() else { return };
-        let mut names: Vec<PathBuf> = std::fs::read_dir(dir.join("c3d"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("c3d")))
-            .collect();
-        names.sort();
+        let names = crate::formats::reference_paths("c3d", "c3d");
+        if names.is_empty() {
+            return;
+        }
         assert!(names.len() >= 20, "{} C3D files", names.len());
         let mut read = 0;
         for path in &names {

@@ -90,18 +90,26 @@ pub(crate) fn reference_bvh(name: &str) -> Option<bvh::Bvh> {
     Some(bvh::read_bvh(&std::fs::read_to_string(dir.join("bvh").join(name)).unwrap()).unwrap())
 }
 
+/// The files of the reference data's `folder` whose extension is `ext` (any case), sorted; empty
+/// when the data is absent.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) fn reference_paths(folder: &str, ext: &str) -> Vec<PathBuf> {
+    let Some(dir) = require_reference_data() else { return Vec::new() };
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir.join(folder))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case(ext)))
+        .collect();
+    paths.sort();
+    paths
+}
+
 /// Every reference BVH file, `(file name, motion)`, sorted by name; empty when the data is absent.
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 pub(crate) fn reference_bvhs() -> Vec<(String, bvh::Bvh)> {
-    let Some(dir) = require_reference_data() else { return Vec::new() };
-    let mut paths: Vec<_> = std::fs::read_dir(dir.join("bvh"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "bvh"))
-        .collect();
-    paths.sort();
-    paths
+    reference_paths("bvh", "bvh")
         .into_iter()
         .map(|p| {
             let name = p.file_name().unwrap().to_string_lossy().into_owned();
