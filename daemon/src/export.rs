@@ -91,6 +91,7 @@ pub fn take_to_c3d(take: &TakeContents) -> Result<C3dFile, ExportError> {
         processor: Processor::Intel,
         software: format!("mocapd {}", env!("CARGO_PKG_VERSION")),
         events: Vec::new(),
+        header_events: Vec::new(),
         notes: Vec::new(),
         groups: Vec::new(),
     })

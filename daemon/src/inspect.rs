@@ -27,7 +27,8 @@ pub struct Inspection {
     pub analog_channels: Option<u64>,
     /// Analog rate, Hz.
     pub analog_rate_hz: Option<f64>,
-    /// Events (C3D), as labels; empty where the format has none.
+    /// Events (C3D), as `CONTEXT LABEL @ T s`: the EVENT group's, then the header's (marked
+    /// `(header)`); empty where the format has none.
     pub events: Option<Vec<String>>,
     /// Joint names (skeleton formats).
     pub joints: Option<Vec<String>>,
@@ -127,6 +128,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
                                 [e.context.as_str(), e.label.as_str()].into_iter().filter(|s| !s.is_empty()).collect();
                             format!("{} @ {:.3} s", name.join(" "), e.time_s)
                         })
+                        .chain(f.header_events.iter().map(|e| format!("{} @ {:.3} s (header)", e.label, e.time_s)))
                         .collect(),
                 ),
                 joints: None,

@@ -12,7 +12,11 @@ Used by tests/tests/c3d_ezc3d.rs to cross-check mocapd's C3D writer and reader a
   camera_masks      first frame, per point, as an integer (bit i = camera i+1),
   analog_channels, analog_rate_hz, analog_labels,
   analog_first_frame  the first frame's analog samples, sample-major (all channels of sample 1, ...),
-  with --all-frames also xyz, all_residuals, all_camera_masks: [frame][point].
+  header_events     {"times": [...], "labels": [...]}: the header's event slots (ezc3d reports all 18),
+  event_labels, event_contexts, event_times: the EVENT group's LABELS, CONTEXTS and TIMES (flat: minutes,
+                    seconds, ...), empty when absent,
+  with --all-frames also xyz, all_residuals, all_camera_masks: [frame][point], and all_analog: [frame]
+  [sample-major values].
 
 Exit status: 0 ok, 2 usage, 3 ezc3d or numpy cannot be imported, 4 ezc3d cannot read the file.
 NaN is not JSON: invalid coordinates are written as null.
@@ -89,7 +93,19 @@ def main(argv):
         "analog_labels": series("ANALOG", "LABELS"),
         "analog_first_frame": [float(analogs[0, ch, s]) for s in range(spf) for ch in range(n_channels)],
     }
+    events = header.get("events", {})
+    out["header_events"] = {
+        "times": [float(t) for t in events.get("events_time", [])],
+        "labels": [str(l) for l in events.get("events_label", [])],
+    }
+    out["event_labels"] = series("EVENT", "LABELS")
+    out["event_contexts"] = series("EVENT", "CONTEXTS")
+    times = params.get("EVENT", {}).get("TIMES", {}).get("value", [])
+    out["event_times"] = [float(t) for t in np.asarray(times, dtype=float).flatten(order="F")] if len(times) else []
     if all_frames:
+        out["all_analog"] = [
+            [float(analogs[0, ch, f * spf + s]) for s in range(spf) for ch in range(n_channels)] for f in range(n_frames)
+        ] if spf else []
         out["xyz"] = [[xyz(f, p) for p in range(n_points)] for f in range(n_frames)]
         out["all_residuals"] = np.asarray(residuals[0].T, dtype=float).tolist()
         out["all_camera_masks"] = [[mask(f, p) for p in range(n_points)] for f in range(n_frames)]

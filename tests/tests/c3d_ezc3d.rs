@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use mocap_tests::{python_script, reference_python};
 use std::process::Command;
 
-use mocap_engine::formats::c3d::{read_c3d, write_c3d, C3dFile, PointSample, Processor};
+use mocap_engine::formats::c3d::{read_c3d, write_c3d, C3dEvent, C3dFile, C3dHeaderEvent, PointSample, Processor};
 use serde_json::Value;
 
 /// What ezc3d reads from `path`.
@@ -93,7 +93,14 @@ fn synthetic() -> C3dFile {
         analog: (0..300).map(|f| (0..4).map(|i| (f * 4 + i) as f32 * 0.25 - 12.0).collect()).collect(),
         processor: Processor::Intel,
         software: format!("mocapd {}", env!("CARGO_PKG_VERSION")),
-        events: Vec::new(),
+        events: vec![
+            C3dEvent { label: "Foot Strike".into(), context: "Left".into(), time_s: 0.5 },
+            C3dEvent { label: "Foot Off".into(), context: "Right".into(), time_s: 61.75 },
+        ],
+        header_events: vec![
+            C3dHeaderEvent { label: "LHS".into(), time_s: 0.5, displayed: true },
+            C3dHeaderEvent { label: "RTO".into(), time_s: 1.25, displayed: false },
+        ],
         notes: Vec::new(),
         groups: Vec::new(),
     }
@@ -143,6 +150,13 @@ fn ezc3d_reads_what_mocapd_writes() {
     }
     let step = f64_of(&got["point_scale"]).abs();
     assert!((step - 0.01).abs() < 1e-9, "POINT:SCALE {step}");
+    // Events, both kinds: the header's slots and the EVENT group (TIMES as minutes, seconds).
+    assert_eq!(got["header_events"]["labels"][0], "LHS ");
+    assert_eq!(got["header_events"]["labels"][1], "RTO ");
+    assert!((f64_of(&got["header_events"]["times"][1]) - 1.25).abs() < 1e-9);
+    assert_eq!(got["event_labels"], serde_json::json!(["Foot Strike", "Foot Off"]));
+    assert_eq!(got["event_contexts"], serde_json::json!(["Left", "Right"]));
+    assert_eq!(got["event_times"], serde_json::json!([0.0, 0.5, 1.0, 1.75]));
 
     // The first-frame summary and the all-frames arrays agree.
     assert_eq!(got["first_frame_xyz"], got["xyz"][0]);
@@ -263,7 +277,7 @@ fn our_reader_agrees_with_ezc3d_on_the_reference_files() {
                 continue;
             }
         };
-        let got = match ezc3d(path, false) {
+        let got = match ezc3d(path, true) {
             Ezc3d::Read(v) => v,
             Ezc3d::Rejected(why) => {
                 eprintln!("{name}: not compared, {why}");
@@ -296,25 +310,68 @@ fn our_reader_agrees_with_ezc3d_on_the_reference_files() {
                 assert!((a - b).abs() <= 1e-4 * a.abs().max(1.0), "{name}: analog value {i}: ezc3d {a}, ours {b}");
             }
         }
-        if let Some(first) = ours.frames.first() {
-            for (p, sample) in first.iter().enumerate() {
-                let theirs = &got["first_frame_xyz"][p];
+        // Every frame: validity and coordinates (6e-5 relative: ezc3d converts integer files through
+        // float32 scale products in another order than ours; real disagreements are whole units).
+        let mut points_compared = 0usize;
+        for (f, frame) in ours.frames.iter().enumerate() {
+            for (p, sample) in frame.iter().enumerate() {
+                let theirs = &got["xyz"][f][p];
                 match sample {
-                    None => assert!(theirs.is_null(), "{name}: point {p} invalid for us, {theirs} for ezc3d"),
+                    None => assert!(theirs.is_null(), "{name}: frame {f} point {p} invalid for us, {theirs} for ezc3d"),
                     Some(s) => {
-                        assert!(!theirs.is_null(), "{name}: point {p} valid for us ({:?}), invalid for ezc3d", s.xyz);
+                        assert!(
+                            !theirs.is_null(),
+                            "{name}: frame {f} point {p} valid for us ({:?}), invalid for ezc3d",
+                            s.xyz
+                        );
                         for k in 0..3 {
                             let (a, b) = (f64_of(&theirs[k]), f64::from(s.xyz[k]));
                             assert!(
                                 (a - b).abs() <= 6e-5 * a.abs().max(1.0),
-                                "{name}: point {p}: {theirs} vs {:?}",
+                                "{name}: frame {f} point {p}: {theirs} vs {:?}",
                                 s.xyz
                             );
                         }
+                        points_compared += 1;
                     }
                 }
             }
         }
+        // Every analog sample of every frame (the same 1e-4 as the first frame's).
+        if !ours.analog_labels.is_empty() {
+            for (f, values) in ours.analog.iter().enumerate() {
+                let theirs = got["all_analog"][f].as_array().unwrap();
+                assert_eq!(theirs.len(), values.len(), "{name}: frame {f} analog values");
+                for (i, (a, b)) in theirs.iter().map(f64_of).zip(values).enumerate() {
+                    let b = f64::from(*b);
+                    assert!((a - b).abs() <= 1e-4 * a.abs().max(1.0), "{name}: frame {f} analog {i}: {a} vs {b}");
+                }
+            }
+        }
+        // Header events: ezc3d lists all 18 slots; ours are the declared ones, which must match its first.
+        let times: Vec<f64> = got["header_events"]["times"].as_array().unwrap().iter().map(f64_of).collect();
+        let labels: Vec<&str> =
+            got["header_events"]["labels"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().trim()).collect();
+        for (i, e) in ours.header_events.iter().enumerate() {
+            assert_eq!(labels.get(i).copied(), Some(e.label.as_str()), "{name}: header event {i}");
+            assert!((times[i] - f64::from(e.time_s)).abs() < 1e-6, "{name}: header event {i} time");
+        }
+        // EVENT group: labels, contexts, and minutes * 60 + seconds.
+        let event_labels: Vec<&str> =
+            got["event_labels"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().trim()).collect();
+        let event_times: Vec<f64> = got["event_times"].as_array().unwrap().iter().map(f64_of).collect();
+        for (i, e) in ours.events.iter().enumerate() {
+            assert_eq!(event_labels.get(i).copied(), Some(e.label.as_str()), "{name}: event {i}");
+            let t = event_times[2 * i] * 60.0 + event_times[2 * i + 1];
+            assert!((t - e.time_s).abs() < 1e-6, "{name}: event {i} at {t} vs {}", e.time_s);
+        }
+        eprintln!(
+            "{name}: {} frames, {points_compared} points, {} analog frames, {} header events, {} events agree",
+            ours.frames.len(),
+            if ours.analog_labels.is_empty() { 0 } else { ours.analog.len() },
+            ours.header_events.len(),
+            ours.events.len()
+        );
         compared.push(name);
     }
     eprintln!("ours and ezc3d agree on {} reference files: {compared:?}", compared.len());

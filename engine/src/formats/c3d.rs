@@ -165,8 +165,14 @@ pub struct C3dFile {
     pub software: String,
     /// Events of the `EVENT` parameter group (`USED`, `LABELS`, `CONTEXTS`, `TIMES` as minutes and
     /// seconds), in file order. Read tolerantly: a malformed `EVENT` group gives no events rather than
-    /// losing the file. Not written yet.
+    /// losing the file. The writer writes `EVENT:USED`, `LABELS`, `CONTEXTS` and `TIMES` from these.
+    /// When a file's events could not be read whole (a malformed or inconsistent group), those
+    /// parameters stay in [`C3dFile::groups`] instead and are written back from there unchanged.
     pub events: Vec<C3dEvent>,
+    /// The header's events (words 150-234: at most 18, each a time, a label of up to 4 characters and
+    /// a display flag), the older place for events that Vicon Workstation and many gait tools still
+    /// fill. Read and written back.
+    pub header_events: Vec<C3dHeaderEvent>,
     /// What the reader tolerated in a malformed file, one sentence each (empty for a sound file; the
     /// writer ignores it), e.g. a frame count the data cannot hold.
     pub notes: Vec<String>,
@@ -238,6 +244,20 @@ fn managed(group: &str, name: &str) -> bool {
 /// The groups the writer always writes, with their ids.
 const WRITER_GROUPS: [(&str, u8); 4] = [("POINT", 1), ("ANALOG", 2), ("TRIAL", 3), ("MANUFACTURER", 4)];
 
+/// One event of the C3D header.
+#[derive(Debug, Clone, PartialEq)]
+pub struct C3dHeaderEvent {
+    /// Label, at most 4 ASCII characters (`RHS`); trailing spaces and NULs are not kept.
+    pub label: String,
+    /// Time from the start of the capture, s.
+    pub time_s: f32,
+    /// The display flag (byte 0 on disk = displayed).
+    pub displayed: bool,
+}
+
+/// Most events the header holds.
+pub const HEADER_EVENTS_MAX: usize = 18;
+
 /// One event of a C3D file (`EVENT` parameter group).
 #[derive(Debug, Clone, PartialEq)]
 pub struct C3dEvent {
@@ -247,6 +267,24 @@ pub struct C3dEvent {
     pub context: String,
     /// `EVENT:TIMES`: minutes * 60 + seconds, from the start of the capture.
     pub time_s: f64,
+}
+
+impl C3dFile {
+    /// Replace the events: sets [`C3dFile::events`] and removes the rest of the `EVENT` group from
+    /// [`C3dFile::groups`] (per-event arrays such as `ICON_IDS` or `DESCRIPTIONS` would no longer match
+    /// the new events), so the writer writes the `EVENT` group from `events` alone.
+    pub fn set_events(&mut self, events: Vec<C3dEvent>) {
+        self.events = events;
+        self.groups.retain(|g| !g.name.eq_ignore_ascii_case("EVENT"));
+    }
+
+    /// Whether [`C3dFile::groups`] carries the `EVENT` group's own events (`EVENT:USED`).
+    fn groups_carry_events(&self) -> bool {
+        self.groups
+            .iter()
+            .filter(|g| g.name.eq_ignore_ascii_case("EVENT"))
+            .any(|g| g.parameters.iter().any(|p| p.name.eq_ignore_ascii_case("USED")))
+    }
 }
 
 impl Default for C3dFile {
@@ -265,6 +303,7 @@ impl Default for C3dFile {
             processor: Processor::Intel,
             software: String::new(),
             events: Vec::new(),
+            header_events: Vec::new(),
             notes: Vec::new(),
             groups: Vec::new(),
         }
@@ -372,6 +411,27 @@ fn check(file: &C3dFile) -> Result<Plan, C3dError> {
     if file.first_frame == 0 {
         return Err(invalid("first_frame is 1-based: 0 is not a frame number"));
     }
+    if file.header_events.len() > HEADER_EVENTS_MAX {
+        return Err(invalid(format!(
+            "{} header events; the header holds at most {HEADER_EVENTS_MAX} (put the rest in events)",
+            file.header_events.len()
+        )));
+    }
+    for e in &file.header_events {
+        if e.label.len() > 4 || !e.label.bytes().all(|b| b.is_ascii_graphic() || b == b' ') {
+            return Err(invalid(format!("header event label {:?}: at most 4 ASCII characters", e.label)));
+        }
+        if !e.time_s.is_finite() {
+            return Err(invalid(format!("header event {:?} at time {}", e.label, e.time_s)));
+        }
+    }
+    for e in &file.events {
+        check_str("event label", &e.label)?;
+        check_str("event context", &e.context)?;
+        if !(e.time_s.is_finite() && e.time_s >= 0.0) {
+            return Err(invalid(format!("event {:?} at time {} s: must be finite and >= 0", e.label, e.time_s)));
+        }
+    }
     let n_frames = u32::try_from(file.frames.len()).map_err(|_| invalid("more than 2^32 frames"))?;
     let last_frame = (file.first_frame - 1)
         .checked_add(n_frames)
@@ -464,6 +524,8 @@ const G_POINT: u8 = 1;
 const G_ANALOG: u8 = 2;
 const G_TRIAL: u8 = 3;
 const G_MANUFACTURER: u8 = 4;
+/// Id of the `EVENT` group when the writer writes it from [`C3dFile::events`].
+const G_EVENT: u8 = 5;
 
 impl ParamSection {
     fn new() -> Self {
@@ -657,7 +719,30 @@ fn parameters(file: &C3dFile, plan: &Plan) -> Result<(Vec<u8>, u16), C3dError> {
     ps.string(G_MANUFACTURER, "COMPANY", "mocapd")?;
     ps.string(G_MANUFACTURER, "SOFTWARE", &file.software)?;
     ps.string(G_MANUFACTURER, "VERSION_LABEL", env!("CARGO_PKG_VERSION"))?;
-    extra_groups(&mut ps, &file.groups)?;
+    let has_event_group = file.groups.iter().any(|g| g.name.eq_ignore_ascii_case("EVENT"));
+    let write_events = (!file.events.is_empty() || has_event_group) && !file.groups_carry_events();
+    if write_events {
+        ps.group_described(G_EVENT, "EVENT", group_description(&file.groups, "EVENT"));
+        ps.int(G_EVENT, "USED", u16::try_from(file.events.len()).map_err(|_| invalid("more than 65535 events"))?)?;
+        let labels: Vec<&str> = file.events.iter().map(|e| e.label.as_str()).collect();
+        let contexts: Vec<&str> = file.events.iter().map(|e| e.context.as_str()).collect();
+        ps.series("LABELS", &labels, |ps, name, chunk| ps.strings(G_EVENT, name, chunk))?;
+        ps.series("CONTEXTS", &contexts, |ps, name, chunk| ps.strings(G_EVENT, name, chunk))?;
+        // TIMES is [2, n]: minutes, then seconds within the minute (c3d.org; Vicon's layout).
+        let times: Vec<[f32; 2]> = file
+            .events
+            .iter()
+            .map(|e| {
+                let minutes = (e.time_s / 60.0).floor();
+                [minutes as f32, (e.time_s - 60.0 * minutes) as f32]
+            })
+            .collect();
+        ps.series("TIMES", &times, |ps, name, chunk| {
+            let data: Vec<u8> = chunk.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+            ps.record(G_EVENT, name, TYPE_FLOAT, &[2, chunk.len()], &data)
+        })?;
+    }
+    extra_groups(&mut ps, &file.groups, write_events)?;
 
     let (mut section, blocks) = ps.finish()?;
     // Header block 1, parameters from block 2, data right after them.
@@ -668,8 +753,15 @@ fn parameters(file: &C3dFile, plan: &Plan) -> Result<(Vec<u8>, u16), C3dError> {
 
 /// The groups of [`C3dFile::groups`], after the writer's own: parameters the writer manages are
 /// skipped, groups of the same name (any case) share an id, new groups take ids from 5.
-fn extra_groups(ps: &mut ParamSection, groups: &[C3dGroup]) -> Result<(), C3dError> {
+///
+/// With `events_written`, the writer wrote `EVENT` itself (id [`G_EVENT`]): an `EVENT` group in
+/// `groups` shares that id and its `USED`, `LABELS`, `CONTEXTS` and `TIMES` are skipped.
+fn extra_groups(ps: &mut ParamSection, groups: &[C3dGroup], events_written: bool) -> Result<(), C3dError> {
     let mut ids: Vec<(String, u8)> = WRITER_GROUPS.iter().map(|(n, id)| ((*n).to_string(), *id)).collect();
+    if events_written {
+        ids.push(("EVENT".to_string(), G_EVENT));
+    }
+    let event_managed = |group: &str, name: &str| events_written && event_param(group, name);
     for g in groups {
         let name_ok = |what: &str, n: &str| {
             if n.is_empty() || n.len() > 127 || !n.bytes().all(|b| b.is_ascii_graphic()) {
@@ -693,7 +785,7 @@ fn extra_groups(ps: &mut ParamSection, groups: &[C3dGroup]) -> Result<(), C3dErr
         };
         for p in &g.parameters {
             name_ok("parameter name", &p.name)?;
-            if managed(&g.name, &p.name) {
+            if managed(&g.name, &p.name) || event_managed(&g.name, &p.name) {
                 continue;
             }
             let count: usize = p.dims.iter().product();
@@ -735,7 +827,16 @@ fn header(file: &C3dFile, plan: &Plan, data_start: u16) -> [u8; BLOCK] {
     put(12, [rate[2], rate[3]]);
     put(148, 0u16.to_le_bytes()); // no label/range section
     put(150, FOUR_CHAR_LABELS.to_le_bytes());
-    put(151, 0u16.to_le_bytes()); // no header events
+    put(151, (file.header_events.len() as u16).to_le_bytes());
+    for (i, e) in file.header_events.iter().enumerate() {
+        let at = HEADER_EVENT_TIMES + 4 * i;
+        h[at..at + 4].copy_from_slice(&e.time_s.to_le_bytes());
+        h[HEADER_EVENT_FLAGS + i] = u8::from(!e.displayed);
+        let at = HEADER_EVENT_LABELS + 4 * i;
+        let mut label = [b' '; 4];
+        label[..e.label.len()].copy_from_slice(e.label.as_bytes());
+        h[at..at + 4].copy_from_slice(&label);
+    }
     h
 }
 
@@ -1072,12 +1173,32 @@ struct Header {
     data_start: u16,
     samples_per_frame: u16,
     rate: f32,
+    events: Vec<C3dHeaderEvent>,
+    /// Header events declared beyond the 18 the header holds (a damaged header).
+    events_declared: usize,
 }
+
+/// Byte offsets in the header block of the event times (words 153-188), display flags (bytes from
+/// word 189) and labels (words 199-234, 4 characters each).
+const HEADER_EVENT_TIMES: usize = 304;
+const HEADER_EVENT_FLAGS: usize = 376;
+const HEADER_EVENT_LABELS: usize = 396;
 
 impl Header {
     fn parse(h: &[u8], codec: Codec) -> Result<Self, C3dError> {
         let w = |word: usize| u16_at(codec, h, 2 * (word - 1), "header");
+        let declared = usize::from(w(151)?);
+        let mut events = Vec::new();
+        for i in 0..declared.min(HEADER_EVENTS_MAX) {
+            let time_s = f32_at(codec, h, HEADER_EVENT_TIMES + 4 * i, "header")?;
+            let flag = h.get(HEADER_EVENT_FLAGS + i).copied().unwrap_or(0);
+            let label = h.get(HEADER_EVENT_LABELS + 4 * i..HEADER_EVENT_LABELS + 4 * i + 4).unwrap_or(&[]);
+            let label = String::from_utf8_lossy(label).trim_end_matches([' ', '\0']).to_string();
+            events.push(C3dHeaderEvent { label, time_s, displayed: flag == 0 });
+        }
         Ok(Header {
+            events,
+            events_declared: declared,
             points: w(2)?,
             analog_per_frame: w(3)?,
             first_frame: w(4)?,
@@ -1382,8 +1503,14 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         }
     }
 
-    let events = read_events(&params).unwrap_or_default();
-    let groups = kept_groups(&params);
+    let (events, events_exact) = read_events(&params).unwrap_or_default();
+    if header.events_declared > HEADER_EVENTS_MAX {
+        notes.push(format!(
+            "the header declares {} events; it holds at most {HEADER_EVENTS_MAX}, so the first {HEADER_EVENTS_MAX} were read",
+            header.events_declared
+        ));
+    }
+    let groups = kept_groups(&params, events_exact);
     Ok(C3dFile {
         point_labels,
         point_descriptions,
@@ -1397,6 +1524,7 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
         processor,
         software,
         events,
+        header_events: header.events,
         notes,
         groups,
     })
@@ -1405,13 +1533,16 @@ pub fn read_c3d(bytes: &[u8]) -> Result<C3dFile, C3dError> {
 /// Every group with its parameters that [`managed`] does not cover (see [`C3dFile::groups`]).
 /// Groups of the same name (any case) are merged; parameters of a group id without a group record
 /// are dropped.
-fn kept_groups(params: &Params<'_>) -> Vec<C3dGroup> {
+///
+/// With `events_exact` (the `EVENT` group's events read whole: [`read_events`]), `EVENT:USED`,
+/// `LABELS`, `CONTEXTS` and `TIMES` are left out too: [`C3dFile::events`] carries them.
+fn kept_groups(params: &Params<'_>, events_exact: bool) -> Vec<C3dGroup> {
     let mut out: Vec<C3dGroup> = Vec::new();
     for (id, gname, description) in &params.groups {
         let parameters: Vec<C3dParameter> = params
             .params
             .iter()
-            .filter(|p| p.group_id == *id && !managed(gname, &p.name))
+            .filter(|p| p.group_id == *id && !managed(gname, &p.name) && !(events_exact && event_param(gname, &p.name)))
             .map(|p| {
                 let codec = p.codec;
                 let value = match p.kind {
@@ -1429,7 +1560,8 @@ fn kept_groups(params: &Params<'_>) -> Vec<C3dGroup> {
             g.parameters.extend(parameters);
             continue;
         }
-        let writer_group = WRITER_GROUPS.iter().any(|(n, _)| n.eq_ignore_ascii_case(gname));
+        let writer_group = WRITER_GROUPS.iter().any(|(n, _)| n.eq_ignore_ascii_case(gname))
+            || (events_exact && gname.eq_ignore_ascii_case("EVENT"));
         if writer_group && parameters.is_empty() {
             continue;
         }
@@ -1438,21 +1570,33 @@ fn kept_groups(params: &Params<'_>) -> Vec<C3dGroup> {
     out
 }
 
-/// The `EVENT` group's events; `None` when it is absent or malformed.
-fn read_events(params: &Params<'_>) -> Option<Vec<C3dEvent>> {
+/// Whether `GROUP:NAME` is one of the `EVENT` parameters [`C3dFile::events`] stands for (`USED`,
+/// `LABELS`, `CONTEXTS`, `TIMES`, and continuations such as `LABELS2`).
+fn event_param(group: &str, name: &str) -> bool {
+    let base = name.trim_end_matches(|c: char| c.is_ascii_digit());
+    group.eq_ignore_ascii_case("EVENT")
+        && ["USED", "LABELS", "CONTEXTS", "TIMES"]
+            .iter()
+            .any(|n| n.eq_ignore_ascii_case(base) || n.eq_ignore_ascii_case(name))
+}
+
+/// The `EVENT` group's events and whether they were read whole (`USED` labels, `2 x USED` times, and
+/// `USED` or no contexts: then the writer can write the same parameters back from them); `None` when
+/// the group is absent or malformed.
+fn read_events(params: &Params<'_>) -> Option<(Vec<C3dEvent>, bool)> {
     let used = params.get("EVENT", "USED")?.first_unsigned().ok()?? as usize;
     let labels = params.series("EVENT", "LABELS", used, |f| f.strings()).ok()?;
     let contexts = params.series("EVENT", "CONTEXTS", used, |f| f.strings()).unwrap_or_default();
     let times = params.get("EVENT", "TIMES")?.numbers().ok()?;
-    Some(
-        (0..used.min(labels.len()).min(times.len() / 2))
-            .map(|i| C3dEvent {
-                label: labels[i].trim().to_string(),
-                context: contexts.get(i).map(|c| c.trim().to_string()).unwrap_or_default(),
-                time_s: times[2 * i] * 60.0 + times[2 * i + 1],
-            })
-            .collect(),
-    )
+    let exact = labels.len() == used && times.len() == 2 * used && (contexts.is_empty() || contexts.len() == used);
+    let events: Vec<C3dEvent> = (0..used.min(labels.len()).min(times.len() / 2))
+        .map(|i| C3dEvent {
+            label: labels[i].trim().to_string(),
+            context: contexts.get(i).map(|c| c.trim().to_string()).unwrap_or_default(),
+            time_s: times[2 * i] * 60.0 + times[2 * i + 1],
+        })
+        .collect();
+    Some((events, exact))
 }
 
 #[cfg(test)]
@@ -1503,6 +1647,7 @@ mod tests {
             processor: Processor::Intel,
             software: "mocapd test".into(),
             events: Vec::new(),
+            header_events: Vec::new(),
             notes: Vec::new(),
             groups: Vec::new(),
         }
@@ -2087,6 +2232,76 @@ mod tests {
         if let Some(real) = reference("sample01_Eb015pi.c3d") {
             fuzz(&real, &mut rng, 1000, 11 * BLOCK);
         }
+    }
+
+    /// Header events, against the files' own header bytes as ezc3d 1.7.2 reports them: the Eb015 set
+    /// (Intel, DEC and MIPS twins of one trial) has RIC 2.72 s, RHS 5.40 s, RTO 7.32 s; the MIPS twin
+    /// must read the same through its big-endian words.
+    #[test]
+    fn formats_c3d_reads_header_events() {
+        let Some(dir) = crate::formats::require_reference_data() else { return };
+        for name in ["sample01_Eb015pi.c3d", "sample01_Eb015vi.c3d", "sample01_Eb015si.c3d"] {
+            let f = read_c3d(&std::fs::read(dir.join("c3d").join(name)).unwrap()).unwrap();
+            let got: Vec<(&str, f32, bool)> =
+                f.header_events.iter().map(|e| (e.label.as_str(), e.time_s, e.displayed)).collect();
+            assert_eq!(got.len(), 3, "{name}: {got:?}");
+            for ((label, time, _), (want_label, want_time)) in
+                got.iter().zip([("RIC", 2.72f32), ("RHS", 5.4), ("RTO", 7.32)])
+            {
+                assert_eq!(*label, want_label, "{name}");
+                // f32 as stored; DEC's F-floating converts exactly to IEEE for these values.
+                assert!((time - want_time).abs() < 1e-6, "{name}: {label} at {time}");
+            }
+        }
+        let none = read_c3d(&std::fs::read(dir.join("c3d/sample03_gait-pig.c3d")).unwrap()).unwrap();
+        assert!(none.header_events.is_empty());
+    }
+
+    /// Header events and the EVENT group written from `events` come back as written; `set_events`
+    /// on a file read replaces the events the file had (the Vicon gait file's 18).
+    #[test]
+    #[allow(clippy::float_cmp)] // header times are f32 written and read bit for bit
+    fn formats_c3d_writes_events() {
+        let mut file = synthetic(4, 10, 3);
+        file.header_events = vec![
+            C3dHeaderEvent { label: "RHS".into(), time_s: 0.125, displayed: true },
+            C3dHeaderEvent { label: "LTO".into(), time_s: 0.5, displayed: false },
+        ];
+        file.events = vec![
+            C3dEvent { label: "Foot Strike".into(), context: "Right".into(), time_s: 61.25 },
+            C3dEvent { label: "Foot Off".into(), context: "Left".into(), time_s: 0.375 },
+        ];
+        let mut bytes = Vec::new();
+        write_c3d(&mut bytes, &file).unwrap();
+        let back = read_c3d(&bytes).unwrap();
+        assert_eq!(back.header_events, file.header_events);
+        assert_eq!(back.events.len(), 2);
+        for (a, b) in back.events.iter().zip(&file.events) {
+            assert_eq!((&a.label, &a.context), (&b.label, &b.context));
+            // minutes + seconds in f32: 61.25 = 1 min 1.25 s, exact in binary.
+            assert_eq!(a.time_s, b.time_s);
+        }
+        // A second round trip keeps them (now carried by the EVENT group the reader kept).
+        let mut again = Vec::new();
+        write_c3d(&mut again, &back).unwrap();
+        assert_eq!(read_c3d(&again).unwrap().events, back.events);
+
+        let mut too_many = file.clone();
+        too_many.header_events = vec![C3dHeaderEvent { label: "X".into(), time_s: 0.0, displayed: true }; 19];
+        assert!(write_c3d(Vec::new(), &too_many).is_err());
+        too_many.header_events = vec![C3dHeaderEvent { label: "TOOLONG".into(), time_s: 0.0, displayed: true }];
+        assert!(write_c3d(Vec::new(), &too_many).is_err());
+
+        let Some(dir) = crate::formats::require_reference_data() else { return };
+        let mut vicon =
+            read_c3d(&std::fs::read(dir.join("c3d/sample00_Vicon_pyCGM2_CGM24_Walking01.c3d")).unwrap()).unwrap();
+        assert_eq!(vicon.events.len(), 18);
+        vicon.set_events(vec![C3dEvent { label: "Start".into(), context: "General".into(), time_s: 1.5 }]);
+        let mut bytes = Vec::new();
+        write_c3d(&mut bytes, &vicon).unwrap();
+        let back = read_c3d(&bytes).unwrap();
+        assert_eq!(back.events, vicon.events);
+        assert_eq!(back.point_labels, vicon.point_labels);
     }
 
     /// `EVENT` parameters, against ezc3d 1.7.2's reading of the same files: the Vicon gait file has 18
