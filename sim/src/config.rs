@@ -64,6 +64,10 @@ pub struct StageConfig {
     pub marker_radius_m: f64,
     /// Walking speed of the performer along its path, m/s (allowed 0..=2.5; 0 stands still).
     pub walk_speed_m_s: f64,
+    /// Seconds the walk scenario holds a T-pose at its start before it blends into the walk over
+    /// [`crate::performer::T_POSE_BLEND_S`] (allowed 0..=3600; 0 walks from the first frame). Takes
+    /// that start in a T-pose can be labelled automatically.
+    pub t_pose_s: f64,
     /// What the cameras see: the walking performer, a calibration wand, or an L-frame
     /// (see [`crate::props`]).
     pub scenario: Scenario,
@@ -84,6 +88,11 @@ pub enum Scenario {
     Wand,
     /// A 4-marker L-frame lying still on the floor at the origin.
     Lframe,
+    /// A static trial: the performer standing still in the T-pose at the origin, facing +x
+    /// ([`crate::performer::Performer::static_pose`]).
+    TPose,
+    /// A range-of-motion trial at the origin ([`crate::performer::Performer::rom_pose`]).
+    Rom,
 }
 
 /// Settings of the simulated electromagnetic tracker (a Polhemus Liberty with one sensor).
@@ -122,6 +131,7 @@ impl Default for StageConfig {
             drop_probability: 0.0,
             marker_radius_m: 0.007,
             walk_speed_m_s: 1.2,
+            t_pose_s: 0.0,
             scenario: Scenario::Walk,
             wand_length_m: 0.5,
             tracker: TrackerConfig::default(),
@@ -190,6 +200,7 @@ impl StageConfig {
         check_f64("drop-probability", self.drop_probability, 0.0, 1.0, "")?;
         check_f64("marker-radius-m", self.marker_radius_m, 0.001, 0.05, " m")?;
         check_f64("walk-speed-m-s", self.walk_speed_m_s, 0.0, 2.5, " m/s")?;
+        check_f64("t-pose-s", self.t_pose_s, 0.0, 3600.0, " s")?;
         check_f64("wand-length-m", self.wand_length_m, 0.1, 2.0, " m")?;
         let t = &self.tracker;
         check_f64("tracker.rate-hz", t.rate_hz, 1.0, 960.0, " Hz")?;

@@ -55,6 +55,8 @@ pub const CONTACT_SOFTNESS_M: f64 = 0.006;
 pub const MARKER_BASE_M: f64 = 0.002;
 /// Height of the pelvis joint in the T-pose (both feet flat on the floor), m.
 pub const T_POSE_PELVIS_HEIGHT_M: f64 = 0.99;
+/// Time the walk takes to blend from its starting T-pose into the gait, s ([`Performer::walk_pose`]).
+pub const T_POSE_BLEND_S: f64 = 1.0;
 
 /// Names of the joints (and of their segments), in skeleton order: every parent comes before its
 /// children.
@@ -587,9 +589,80 @@ impl Performer {
         }
     }
 
-    /// The pose at stage time `t` (seconds).
+    /// The pose at stage time `t` (seconds): walking from `t = 0`.
     pub fn pose(&self, t: f64) -> Pose {
-        let d = self.speed_m_s * t; // distance walked
+        self.gait_pose(self.speed_m_s * t, 1.0, t)
+    }
+
+    /// The walk with a T-pose at its start: the performer stands in the T-pose (at the walk's start
+    /// point, facing along the path) for `t_pose_s` seconds, then blends into the walk over
+    /// [`T_POSE_BLEND_S`] (every local rotation slerped from the identity to the gait's with a smoothstep
+    /// weight, and the distance walked the integral of that weight times the speed, so the motion stays
+    /// C1). `t_pose_s <= 0` is [`Performer::pose`].
+    pub fn walk_pose(&self, t: f64, t_pose_s: f64) -> Pose {
+        if t_pose_s <= 0.0 {
+            return self.pose(t);
+        }
+        let u = ((t - t_pose_s) / T_POSE_BLEND_S).clamp(0.0, 1.0);
+        let w = u * u * (3.0 - 2.0 * u);
+        // Integral of the smoothstep over the blend: (u^3 - u^4 / 2) * blend.
+        let walked_s = if t >= t_pose_s + T_POSE_BLEND_S {
+            t - t_pose_s - 0.5 * T_POSE_BLEND_S
+        } else {
+            (u.powi(3) - 0.5 * u.powi(4)) * T_POSE_BLEND_S
+        };
+        self.gait_pose(self.speed_m_s * walked_s, w, t)
+    }
+
+    /// A static trial: the T-pose at the origin facing +x, feet on the floor (the same floor contact as
+    /// every other pose), for every `t`.
+    pub fn static_pose(&self, t: f64) -> Pose {
+        let local = [UnitQuaternion::identity(); JOINT_COUNT];
+        self.grounded(Isometry3::translation(0.0, 0.0, T_POSE_PELVIS_HEIGHT_M), &local, t)
+    }
+
+    /// A range-of-motion trial at the origin, facing +x: starting from the T-pose, every joint a
+    /// skeleton solver calibrates moves through a wide range at its own frequency (no two the same, so
+    /// the trial covers combinations): hips (flexion -15..55 deg, abduction +-25, rotation +-20), knees
+    /// (0..70 flexion), ankles (+-20), shoulders (+-45 on each axis about the T-pose), elbows (0..90),
+    /// wrists (+-20), spine, chest and neck (+-12 each axis), head (+-25 yaw). The amplitudes ramp in
+    /// over the first second. The pelvis stays over the origin; the lower foot stays on the floor.
+    pub fn rom_pose(&self, t: f64) -> Pose {
+        let u = t.clamp(0.0, 1.0);
+        let ramp = u * u * (3.0 - 2.0 * u);
+        let s = |period_s: f64, phase: f64| ramp * (TAU * t / period_s + phase).sin();
+        let mut local = [UnitQuaternion::identity(); JOINT_COUNT];
+        let ball = |x: f64, y: f64, z: f64| UnitQuaternion::from_scaled_axis(v(x, y, z));
+        local[SPINE] = ball(deg(12.0) * s(5.3, 0.0), deg(12.0) * s(6.1, 1.0), deg(12.0) * s(4.7, 2.0));
+        local[CHEST] = ball(deg(10.0) * s(5.9, 0.5), deg(10.0) * s(4.3, 1.5), deg(10.0) * s(6.7, 2.5));
+        local[NECK] = ball(deg(12.0) * s(3.7, 0.3), deg(12.0) * s(4.1, 1.3), deg(12.0) * s(3.3, 2.3));
+        local[HEAD] = ball(deg(10.0) * s(2.9, 0.7), deg(10.0) * s(3.1, 1.7), deg(25.0) * s(3.9, 2.7));
+        local[L_CLAVICLE] = ball(deg(6.0) * s(4.9, 0.2), 0.0, deg(6.0) * s(5.7, 1.2));
+        local[R_CLAVICLE] = ball(deg(6.0) * s(5.1, 0.4), 0.0, deg(6.0) * s(4.5, 1.4));
+        local[L_SHOULDER] = ball(deg(45.0) * s(3.1, 0.0), deg(45.0) * s(3.7, 1.1), deg(45.0) * s(4.3, 2.2));
+        local[R_SHOULDER] = ball(deg(45.0) * s(3.3, 0.6), deg(45.0) * s(3.9, 1.7), deg(45.0) * s(4.1, 2.8));
+        local[L_ELBOW] = rz(-deg(45.0) * (ramp - s(2.3, 0.0)));
+        local[R_ELBOW] = rz(deg(45.0) * (ramp - s(2.5, 0.9)));
+        local[L_WRIST] = ball(deg(20.0) * s(1.9, 0.0), deg(20.0) * s(2.1, 1.0), deg(20.0) * s(1.7, 2.0));
+        local[R_WRIST] = ball(deg(20.0) * s(2.0, 0.5), deg(20.0) * s(1.8, 1.5), deg(20.0) * s(2.2, 2.5));
+        let hip = |p_flex: f64, p_abd: f64, p_rot: f64, phase: f64, side: f64| {
+            ry(-(deg(20.0) * ramp + deg(35.0) * s(p_flex, phase)))
+                * rx(side * deg(25.0) * s(p_abd, phase + 1.0))
+                * rz(side * deg(20.0) * s(p_rot, phase + 2.0))
+        };
+        local[L_HIP] = hip(3.5, 4.5, 5.5, 0.0, 1.0);
+        local[R_HIP] = hip(3.8, 4.9, 5.1, 1.6, -1.0);
+        local[L_KNEE] = ry(deg(35.0) * (ramp - s(2.7, 0.4)));
+        local[R_KNEE] = ry(deg(35.0) * (ramp - s(2.9, 2.0)));
+        local[L_ANKLE] = ry(deg(20.0) * s(1.6, 0.0)) * rx(deg(12.0) * s(2.4, 1.0));
+        local[R_ANKLE] = ry(deg(20.0) * s(1.7, 0.8)) * rx(deg(12.0) * s(2.6, 1.8));
+        self.grounded(Isometry3::translation(0.0, 0.0, T_POSE_PELVIS_HEIGHT_M), &local, t)
+    }
+
+    /// The walking pose after distance `d` (m) along the path, with the gait's local rotations and the
+    /// pelvis's own rotation relative to the heading weighted by `w` (0: the T-pose facing along the path;
+    /// 1: the gait).
+    fn gait_pose(&self, d: f64, w: f64, t: f64) -> Pose {
         let alpha = d / PATH_RADIUS_M; // angle around the circle
         let heading = alpha + FRAC_PI_2;
         let th = TAU * d / self.stride_m; // gait phase angle: 0 = left heel strike
@@ -635,10 +708,27 @@ impl Performer {
         local[R_ANKLE] = ry(-ankle_r);
 
         let centre = v(PATH_RADIUS_M * alpha.cos(), PATH_RADIUS_M * alpha.sin(), 0.0);
-        let sideways = rz(heading) * v(0.0, sway, 0.0);
-        let rotation = rz(heading + pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt);
-        let root = Isometry3::from_parts(Translation3::from(centre + sideways), rotation);
-        let mut world = self.forward_kinematics(root, &local);
+        let root = if w >= 1.0 {
+            let sideways = rz(heading) * v(0.0, sway, 0.0);
+            let rotation = rz(heading + pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt);
+            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+        } else {
+            // Fractional powers of rotations (exact and defined for every angle, unlike slerp near pi).
+            let frac = |q: UnitQuaternion<f64>| UnitQuaternion::from_scaled_axis(q.scaled_axis() * w);
+            for q in &mut local {
+                *q = frac(*q);
+            }
+            let sideways = rz(heading) * v(0.0, w * sway, 0.0);
+            let rotation = rz(heading) * frac(rz(pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt));
+            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+        };
+        self.grounded(root, &local, t)
+    }
+
+    /// Forward kinematics from `root` and `local`, then the whole body lifted so its lowest foot touches
+    /// the floor.
+    fn grounded(&self, root: Isometry3<f64>, local: &[UnitQuaternion<f64>; JOINT_COUNT], t: f64) -> Pose {
+        let mut world = self.forward_kinematics(root, local);
 
         // Put the lowest foot on the floor (smooth minimum over the foot capsules' end spheres).
         let heel = p(FOOT_HEEL[0], FOOT_HEEL[1], FOOT_HEEL[2]);
@@ -952,6 +1042,87 @@ mod tests {
         );
         assert!(vmax < 8.0, "{vmax}");
         assert!(dv2 < 0.6 * dv1, "velocity jumps: {dv1} over 1 ms, {dv2} over 0.5 ms");
+    }
+
+    /// The walk with a starting T-pose: T-pose shape during the hold, the plain walk (shifted by half
+    /// the blend) after it, and C1 through the blend (the same velocity-change test as above).
+    #[test]
+    fn walk_starts_from_a_t_pose_and_blends_smoothly() {
+        let p = performer();
+        let hold = 1.0;
+        let rest = p.t_pose();
+        let rel = |pose: &Pose| -> Vec<Point3<f64>> {
+            let inv = pose.world_from_segment[PELVIS].inverse();
+            pose.joint_positions().iter().map(|q| inv * q).collect()
+        };
+        for t in [0.0, 0.4, 0.99] {
+            for (a, b) in rel(&p.walk_pose(t, hold)).iter().zip(&rel(&rest)) {
+                assert!((a - b).norm() < 1e-9, "not a T-pose at {t}");
+            }
+        }
+        // After the blend the walk is the plain walk, started half a blend late (1e-9 m: rounding).
+        for t in [hold + T_POSE_BLEND_S, 3.7, 9.1] {
+            let a = p.marker_positions(&p.walk_pose(t, hold));
+            let b = p.marker_positions(&p.pose(t - hold - 0.5 * T_POSE_BLEND_S));
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).norm() < 1e-9, "at {t}: {x} vs {y}");
+            }
+        }
+        let vel = |t: f64, h: f64| -> Vec<Vector3<f64>> {
+            let a = p.marker_positions(&p.walk_pose(t - h, hold));
+            let b = p.marker_positions(&p.walk_pose(t + h, hold));
+            a.iter().zip(&b).map(|(x, y)| (y - x) / (2.0 * h)).collect()
+        };
+        let max_dv = |h: f64| -> f64 {
+            let mut dv = 0.0f64;
+            for k in 0..700 {
+                let t = 0.8 + k as f64 * 0.002;
+                for (a, b) in vel(t, h).iter().zip(&vel(t + h, h)) {
+                    dv = dv.max((a - b).norm());
+                }
+            }
+            dv
+        };
+        let (dv1, dv2) = (max_dv(1e-3), max_dv(0.5e-3));
+        // C1: halving h halves the velocity change (0.6 leaves room for rounding); a kink would not shrink.
+        assert!(dv2 < 0.6 * dv1, "velocity jumps in the blend: {dv1} over 1 ms, {dv2} over 0.5 ms");
+        for t in (0..400).map(|k| k as f64 * 0.01) {
+            for j in [L_ANKLE, L_TOE, R_ANKLE, R_TOE] {
+                assert!(p.walk_pose(t, hold).joint_position(j).z >= -1e-3, "{} under the floor at {t}", JOINT_NAMES[j]);
+            }
+        }
+    }
+
+    /// The static trial is still and on the floor; the range of motion moves the joints it promises
+    /// through their ranges, keeps the lowest foot on the floor and the pelvis over the origin.
+    #[test]
+    fn static_and_range_of_motion_trials() {
+        let p = performer();
+        let (a, b) = (p.static_pose(0.0), p.static_pose(17.0));
+        assert_eq!(a.joint_positions(), b.joint_positions());
+        let lows = |pose: &Pose| {
+            p.world_capsules(pose).iter().map(|c| c.a.z.min(c.b.z) - c.radius_m).fold(f64::INFINITY, f64::min)
+        };
+        assert!(lows(&a).abs() < 0.01, "static trial not on the floor: {}", lows(&a));
+        let angle = |pose: &Pose, j: usize| {
+            let parent = p.joints()[j].parent.unwrap_or(PELVIS);
+            (pose.world_from_segment[parent].rotation.inverse() * pose.world_from_segment[j].rotation).angle()
+        };
+        let (mut knee, mut elbow, mut hip, mut shoulder) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        for t in (0..3000).map(|k| k as f64 / 100.0) {
+            let pose = p.rom_pose(t);
+            let low = lows(&pose);
+            assert!((-1e-9..0.01).contains(&low), "lowest point {low} m at {t}");
+            let pelvis = pose.joint_position(PELVIS);
+            assert!(pelvis.x.hypot(pelvis.y) < 1e-9, "the pelvis left the origin at {t}");
+            knee = knee.max(angle(&pose, L_KNEE));
+            elbow = elbow.max(angle(&pose, R_ELBOW));
+            hip = hip.max(angle(&pose, R_HIP));
+            shoulder = shoulder.max(angle(&pose, L_SHOULDER));
+        }
+        // Knee and elbow peak at 70 and 90 deg; hip and shoulder combine three axes (>= 55 and 60 deg).
+        assert!(knee.to_degrees() > 65.0 && elbow.to_degrees() > 85.0, "knee {knee}, elbow {elbow}");
+        assert!(hip.to_degrees() > 55.0 && shoulder.to_degrees() > 60.0, "hip {hip}, shoulder {shoulder}");
     }
 
     #[test]

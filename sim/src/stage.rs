@@ -106,7 +106,9 @@ impl Stage {
     /// Marker names, in the order of [`TruthFrame::markers`].
     pub fn marker_names(&self) -> Vec<String> {
         match self.config.scenario {
-            Scenario::Walk => self.performer.markers().iter().map(|m| m.name.to_string()).collect(),
+            Scenario::Walk | Scenario::TPose | Scenario::Rom => {
+                self.performer.markers().iter().map(|m| m.name.to_string()).collect()
+            }
             Scenario::Wand => props::WAND_MARKER_NAMES.iter().map(|n| n.to_string()).collect(),
             Scenario::Lframe => props::LFRAME_MARKER_NAMES.iter().map(|n| n.to_string()).collect(),
         }
@@ -128,8 +130,15 @@ impl Stage {
     }
 
     /// The performer's pose at stage time `t`, s.
+    ///
+    /// The walk (with its starting T-pose, `t-pose-s`), the static T-pose, or the range of motion; for
+    /// the prop scenarios (wand, L-frame), where no performer is in the volume, the walk.
     pub fn pose(&self, t: f64) -> Pose {
-        self.performer.pose(t)
+        match self.config.scenario {
+            Scenario::TPose => self.performer.static_pose(t),
+            Scenario::Rom => self.performer.rom_pose(t),
+            Scenario::Walk | Scenario::Wand | Scenario::Lframe => self.performer.walk_pose(t, self.config.t_pose_s),
+        }
     }
 
     /// What the cameras see at tick `tick`: markers and capsules in the world.
@@ -137,8 +146,8 @@ impl Stage {
         let t = self.tick_time_s(tick);
         let radius = self.performer.marker_radius_m();
         match self.config.scenario {
-            Scenario::Walk => {
-                let pose = self.performer.pose(t);
+            Scenario::Walk | Scenario::TPose | Scenario::Rom => {
+                let pose = self.pose(t);
                 Scene {
                     markers: self.performer.marker_positions(&pose),
                     capsules: self.performer.world_capsules(&pose),
@@ -191,7 +200,7 @@ impl Stage {
     /// Ground truth of tick `tick`: markers, joints, and which cameras emitted each marker.
     pub fn truth(&self, tick: u64) -> TruthFrame {
         let time_s = self.tick_time_s(tick);
-        let pose = self.performer.pose(time_s);
+        let pose = self.pose(time_s);
         let scene = self.scene(tick);
         let mut seen_by = vec![0u64; scene.markers.len()];
         for cam in 0..self.cameras.len().min(64) {
@@ -262,7 +271,7 @@ impl Stage {
             return None;
         }
         let time_s = self.tracker_record_time_signed(record);
-        let pose = self.performer.pose(time_s);
+        let pose = self.pose(time_s);
         let world_from_sensor = *pose.world_from_segment.get(self.tracker_segment)?;
         Some(TrackerTruth {
             record,
