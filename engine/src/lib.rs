@@ -7,6 +7,7 @@
 //! - [`reconstruct`]: correspondence of unlabelled 2D points across cameras, triangulation.
 //! - [`track`]: frame-to-frame tracking that gives each 3D point a persistent id.
 //! - [`formats`]: C3D and CSV writers (and readers).
+//! - [`skeleton`]: skeleton fitting: marker sets, joint centres, subject calibration, IK, foot locking.
 //! - [`motion`]: motion editing: frequency bands, warping, blending, motion graphs, retargeting.
 //! - [`image`]: greyscale images (8-bit, and 16-bit at full depth) decoded from PNG, JPEG and PGM bytes.
 
@@ -17,6 +18,7 @@ pub mod formats;
 pub mod image;
 pub mod motion;
 pub mod reconstruct;
+pub mod skeleton;
 pub mod track;
 
 #[cfg(test)]

@@ -34,6 +34,7 @@
 pub mod camera;
 pub mod config;
 pub mod factory;
+pub mod measure;
 pub mod performer;
 pub mod props;
 pub mod stage;

@@ -40,6 +40,7 @@
 
 use std::f64::consts::{FRAC_PI_2, TAU};
 
+use mocap_engine::skeleton::{JointKind, MarkerAttachment, Skeleton, SkeletonJoint, SkeletonPose, Subject};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 /// Radius of the circle the pelvis walks around, m (centred on the world origin).
@@ -744,6 +745,56 @@ impl Performer {
             iso.translation.vector.z += lift;
         }
         Pose { time_s: t, world_from_segment: world }
+    }
+
+    /// The performer as the skeleton solver's subject: its true joints and bone offsets and its markers
+    /// on their segments, i.e. what a perfect subject calibration would give. Joint kinds as its gait
+    /// moves them: knees hinge about +y, elbows about +z (right) and -z (left, flexed with `rz(-a)`),
+    /// 0-150 degrees; head_end, hands and toes never rotate (fixed); shoulders and hips are balls up to
+    /// 150 degrees, every other joint a ball up to 90.
+    pub fn subject(&self) -> Subject {
+        let hinge = |axis| JointKind::Hinge { axis, min_rad: 0.0, max_rad: 150f64.to_radians() };
+        let joints = self
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| {
+                let kind = match i {
+                    PELVIS => JointKind::Root,
+                    L_KNEE | R_KNEE => hinge(Vector3::y_axis()),
+                    L_ELBOW => hinge(-Vector3::z_axis()),
+                    R_ELBOW => hinge(Vector3::z_axis()),
+                    HEAD_END | L_HAND | R_HAND | L_TOE | R_TOE => JointKind::Fixed,
+                    L_SHOULDER | R_SHOULDER | L_HIP | R_HIP => JointKind::Ball { max_angle_rad: 150f64.to_radians() },
+                    _ => JointKind::Ball { max_angle_rad: 90f64.to_radians() },
+                };
+                SkeletonJoint { name: j.name.to_string(), parent: j.parent, offset_m: j.offset_m, kind }
+            })
+            .collect();
+        let markers = self
+            .markers
+            .iter()
+            .map(|m| MarkerAttachment { name: m.name.to_string(), segment: m.segment, offset_m: m.offset_m })
+            .collect();
+        Subject { skeleton: Skeleton { joints }, markers }
+    }
+
+    /// `pose` as the skeleton solver's pose of [`Performer::subject`] (local rotation = parent^-1 *
+    /// child; the root's is its world rotation).
+    pub fn skeleton_pose(&self, pose: &Pose) -> SkeletonPose {
+        let w = &pose.world_from_segment;
+        SkeletonPose {
+            root_position_m: w.first().map_or_else(Vector3::zeros, |r| r.translation.vector),
+            rotations: self
+                .joints
+                .iter()
+                .enumerate()
+                .map(|(i, j)| match j.parent {
+                    None => w[i].rotation,
+                    Some(par) => w[par].rotation.inverse() * w[i].rotation,
+                })
+                .collect(),
+        }
     }
 
     /// World positions of every marker in `pose`, m.

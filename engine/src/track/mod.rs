@@ -7,6 +7,8 @@
 //! [`TrackerParams::max_gap_frames`] frames is retired; a point that matches no track starts a new
 //! one with the next id.
 
+pub mod label;
+
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
