@@ -178,6 +178,9 @@ enum MocapCmd {
     },
     /// Move a skeleton motion to a character of other proportions, keeping foot plants and the floor.
     Retarget(crate::retarget::RetargetArgs),
+    /// Fit a skeleton to a take's markers (labelled from its starting T-pose) or a labelled C3D, and
+    /// write it as BVH (and ASF/AMC), with the naive result beside it in the report.
+    Solve(crate::solve::SolveArgs),
     /// Blend the end of one clip into the start of another at their least dissimilar point.
     Blend(crate::graph::BlendArgs),
     /// Motion graphs: build one from clips, walk it along a path on the floor.
@@ -632,6 +635,7 @@ pub fn mocap_main() -> ExitCode {
         }
         MocapCmd::Edit { what } => crate::edit::run(what),
         MocapCmd::Retarget(args) => crate::retarget::run(args),
+        MocapCmd::Solve(args) => crate::solve::run(args),
         MocapCmd::Blend(args) => crate::graph::run_blend(args),
         MocapCmd::Graph { what } => crate::graph::run_graph(what),
         MocapCmd::Inspect { file, json } => match crate::inspect::inspect(&file) {

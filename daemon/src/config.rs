@@ -38,6 +38,9 @@ pub struct Config {
     /// Live streaming servers (each off unless enabled).
     #[serde(default)]
     pub stream: crate::stream::StreamConfig,
+    /// The live skeleton solve (off unless a marker set is given).
+    #[serde(default)]
+    pub skeleton: crate::live_skeleton::SkeletonConfig,
 }
 
 /// `[stage]`.

@@ -107,7 +107,7 @@ fn read(input: &Path) -> Result<Bvh, String> {
 
 /// A progress callback that prints `mocap: WHAT: P %` on stderr at most once a second (the first
 /// line after a second has passed, so short runs print nothing).
-fn progress_line(what: &'static str) -> impl FnMut(usize, usize) {
+pub(crate) fn progress_line(what: &'static str) -> impl FnMut(usize, usize) {
     let start = Instant::now();
     let mut last = start;
     move |done, total| {

@@ -19,6 +19,7 @@ use crate::bus::{QueueStats, SampleBus};
 use crate::config::Config;
 use crate::core::{AcquisitionCore, CoreSettings, CoreStats, Event};
 use crate::evaluate::{Accuracy, Evaluator};
+use crate::live_skeleton::LiveSkeleton;
 use crate::pipeline::LivePipeline;
 use crate::stream::{self, LiveFrame, LiveMarker, LiveRigidBody, ServerSummary, StreamHub, StreamModel};
 use crate::take::{self, Frame3D, TakeDevice, TakeMetadata, TakeWriter};
@@ -70,6 +71,9 @@ pub enum RunError {
     /// A streaming server could not start.
     #[error("{0}")]
     Stream(#[from] stream::StreamError),
+    /// The live skeleton's settings are invalid.
+    #[error("[skeleton]: {0}")]
+    Skeleton(String),
 }
 
 /// Per-device figures of a run.
@@ -329,6 +333,7 @@ pub fn run(
     };
     let mut core = AcquisitionCore::new(&camera_devices, settings);
     let mut pipeline = LivePipeline::new(&calibration, cfg.reconstruction, cfg.tracking, rate);
+    let mut live_skeleton = LiveSkeleton::new(&cfg.skeleton, rate).map_err(RunError::Skeleton)?;
     let mut evaluator =
         (slot_to_sim.len() == calibration.cameras.len()).then(|| Evaluator::new(stage.clone(), slot_to_sim));
     let end = opts.duration.map(|d| start.plus_ns(d.as_nanos() as i64));
@@ -370,8 +375,9 @@ pub fn run(
             }
             if let Event::FrameSet(set) = ev {
                 let frame = pipeline.process(&set);
+                let skeleton = live_skeleton.as_mut().and_then(|s| s.process(&frame).1).map(Arc::new);
                 if !servers.is_empty() {
-                    hub.publish(Arc::new(live_frame(&frame, rate, &rigid_ids, &latest_pose)));
+                    hub.publish(Arc::new(live_frame(&frame, rate, &rigid_ids, &latest_pose, skeleton)));
                 }
                 frames += 1;
                 points_total += frame.points.len() as u64;
@@ -472,6 +478,7 @@ fn live_frame(
     rate: f64,
     rigid_ids: &[(DeviceIndex, u32)],
     latest: &std::collections::HashMap<DeviceIndex, crate::core::PoseEvent>,
+    skeleton: Option<Arc<crate::live_skeleton::LiveSkeletonFrame>>,
 ) -> LiveFrame {
     let rigid_bodies = rigid_ids
         .iter()
@@ -508,6 +515,7 @@ fn live_frame(
         rigid_bodies,
         cameras_missing: frame.cameras_missing,
         out_of_sync: frame.out_of_sync,
+        skeleton,
     }
 }
 

@@ -698,3 +698,37 @@ fn convert_dec_and_mips_c3d_to_intel() {
         }
     }
 }
+
+/// `mocap solve` refuses what it cannot solve with one line that says what to do: an unknown marker
+/// set (the line lists the built-in ones), a C3D whose labels are not the set's, and a walking trial
+/// with no still T-pose to calibrate from (the Vicon gait file: the line points to --static).
+#[test]
+fn solve_refuses_bad_input_in_one_line() {
+    let mocap = || Command::new(env!("CARGO_BIN_EXE_mocap"));
+    let out =
+        mocap().args(["solve", "/nonexistent", "--markerset", "no-such-set", "--bvh", "/tmp/x.bvh"]).output().unwrap();
+    let line = last_error_line(&out);
+    assert!(line.contains("no-such-set") && line.contains("mocapd-sim-41"), "{line}");
+    let Some(data) = mocap_engine::formats::require_reference_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let bvh = dir.path().join("out.bvh");
+    let out = mocap()
+        .arg("solve")
+        .arg(data.join("c3d/sample01_Eb015pi.c3d"))
+        .args(["--markerset", "mocapd-sim-41", "--bvh"])
+        .arg(&bvh)
+        .output()
+        .unwrap();
+    let line = last_error_line(&out);
+    assert!(line.contains("point labels are markers of set mocapd-sim-41"), "{line}");
+    let out = mocap()
+        .arg("solve")
+        .arg(data.join("c3d/sample00_Vicon_pyCGM2_CGM24_Walking01.c3d"))
+        .args(["--markerset", "plug-in-gait-39", "--bvh"])
+        .arg(&bvh)
+        .output()
+        .unwrap();
+    let line = last_error_line(&out);
+    assert!(line.contains("--static"), "{line}");
+    assert!(!bvh.exists(), "nothing is written when the solve fails");
+}

@@ -5,7 +5,8 @@ Usage: osc_receiver.py [--host 127.0.0.1] [--port 39639] [--seconds 20] [--idle 
 
 Used by tests/tests/stream_vmc.rs (pip install python-osc==1.10.2). Binds a pythonosc
 BlockingOSCUDPServer, prints "ready" on its own line once it listens, then collects the messages
-/VMC/Ext/OK, /VMC/Ext/T, /VMC/Ext/Tra/Pos, /mocap/frame and /mocap/marker through a pythonosc
+/VMC/Ext/OK, /VMC/Ext/T, /VMC/Ext/Tra/Pos, /VMC/Ext/Root/Pos, /VMC/Ext/Bone/Pos, /mocap/frame and
+/mocap/marker through a pythonosc
 Dispatcher until --seconds have passed, or --idle seconds passed without a packet after the first
 one. Then it prints one JSON line:
 
@@ -30,7 +31,15 @@ except ImportError as e:  # pragma: no cover
     print(f"cannot import python-osc: {e}", file=sys.stderr)
     sys.exit(3)
 
-ADDRESSES = ["/VMC/Ext/OK", "/VMC/Ext/T", "/VMC/Ext/Tra/Pos", "/mocap/frame", "/mocap/marker"]
+ADDRESSES = [
+    "/VMC/Ext/OK",
+    "/VMC/Ext/T",
+    "/VMC/Ext/Tra/Pos",
+    "/VMC/Ext/Root/Pos",
+    "/VMC/Ext/Bone/Pos",
+    "/mocap/frame",
+    "/mocap/marker",
+]
 
 
 class RecordingDispatcher(dispatcher.Dispatcher):

@@ -49,3 +49,31 @@ pub fn reference_python(module: &str) -> Option<PathBuf> {
 pub fn python_script(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python").join(name)
 }
+
+/// Record a take with the real daemon: `mocapd run --duration SECONDS --record` with `config_toml`
+/// written to `DIR/NAME.toml`, takes under `DIR/takes-NAME`; returns the take folder. Panics (the test
+/// fails) with the daemon's stderr when the run fails.
+pub fn record_take(dir: &std::path::Path, name: &str, config_toml: &str, seconds: &str) -> PathBuf {
+    let config = dir.join(format!("{name}.toml"));
+    if let Err(e) = std::fs::write(&config, config_toml) {
+        panic!("cannot write {}: {e}", config.display());
+    }
+    let takes = dir.join(format!("takes-{name}"));
+    let out = Command::new(binary("mocapd"))
+        .args(["run", "--duration", seconds, "--record", "--config"])
+        .arg(&config)
+        .arg("--takes")
+        .arg(&takes)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run mocapd: {e}"));
+    assert!(out.status.success(), "mocapd run ({name}): {}", String::from_utf8_lossy(&out.stderr));
+    let first = |d: &std::path::Path| -> PathBuf {
+        std::fs::read_dir(d)
+            .ok()
+            .and_then(|mut it| it.next())
+            .and_then(Result::ok)
+            .map(|e| e.path())
+            .unwrap_or_else(|| panic!("{} is empty", d.display()))
+    };
+    first(&first(&takes))
+}

@@ -8,26 +8,15 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use mocap_engine::camera::calibration::Calibration;
-use mocap_tests::binary;
+use mocap_tests::{binary, record_take};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
 const STAGE: &str = "[stage]\nkind = \"sim\"\n\n[sim]\nseed = 7\nrate-hz = 240.0\nnoise-px = 0.3\n";
 
 fn record(dir: &Path, name: &str, scenario: &str, seconds: &str) -> PathBuf {
-    let config = dir.join(format!("{name}.toml"));
-    std::fs::write(&config, format!("{STAGE}scenario = \"{scenario}\"\n\n[sim.tracker]\nenabled = false\n")).unwrap();
-    let takes = dir.join(format!("takes-{name}"));
-    let out = Command::new(binary("mocapd"))
-        .args(["run", "--duration", seconds, "--record", "--config"])
-        .arg(&config)
-        .arg("--takes")
-        .arg(&takes)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "mocapd run ({scenario}): {}", String::from_utf8_lossy(&out.stderr));
-    let session = std::fs::read_dir(&takes).unwrap().next().unwrap().unwrap().path();
-    std::fs::read_dir(session).unwrap().next().unwrap().unwrap().path()
+    let config = format!("{STAGE}scenario = \"{scenario}\"\n\n[sim.tracker]\nenabled = false\n");
+    record_take(dir, name, &config, seconds)
 }
 
 fn truth() -> Calibration {

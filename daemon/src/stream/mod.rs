@@ -43,6 +43,8 @@ pub struct LiveFrame {
     pub cameras_missing: u32,
     /// Cameras out of sync in this frame set.
     pub out_of_sync: u32,
+    /// The live skeleton, once the subject is calibrated (`[skeleton]`).
+    pub skeleton: Option<Arc<crate::live_skeleton::LiveSkeletonFrame>>,
 }
 
 /// A tracked marker.
@@ -577,6 +579,7 @@ mod tests {
             rigid_bodies: vec![],
             cameras_missing: 0,
             out_of_sync: 0,
+            skeleton: None,
         })
     }
 

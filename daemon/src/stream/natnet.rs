@@ -941,6 +941,7 @@ mod tests {
             }],
             cameras_missing: 0,
             out_of_sync: 0,
+            skeleton: None,
         }
     }
 

@@ -47,11 +47,12 @@
 //!
 //! # Skeletons
 //!
-//! No skeleton is solved yet, so no bones are sent. When the solver lands, its pose goes into
-//! [`encode_frame`] after the trackers (see the marked place there): `/VMC/Ext/Root/Pos s:root` with
-//! the root's [`VmcPose`] and one `/VMC/Ext/Bone/Pos s:HumanBodyBones-name` per bone with its local
-//! [`VmcPose`] (both `f:p.xyz f:q.xyzw`, converted with [`VmcPose::from_world`]), in the same bundle.
-//! The conversion is a conjugation, so it holds for parent-relative (local) bone poses as well.
+//! With the live skeleton on (`[skeleton] markerset`), each frame whose skeleton is solved carries,
+//! after the trackers, `/VMC/Ext/Root/Pos s:root` with the root joint's world [`VmcPose`] and one
+//! `/VMC/Ext/Bone/Pos s:HumanBodyBones-name` per humanoid bone ([`humanoid_bone`]) with its pose
+//! relative to its parent (both `f:p.xyz f:q.xyzw`, converted with [`VmcPose::from_world`]), in the
+//! same bundle. The conversion is a conjugation, so it holds for parent-relative (local) bone poses
+//! as well. The rest pose is the T-pose the subject was calibrated in, VMC's shared avatar rest pose.
 //!
 //! # Counters
 //!
@@ -285,30 +286,98 @@ pub fn encode_frame(
                 fallback.as_str()
             }
         };
-        let [px, py, pz] = pose.position;
-        let [qx, qy, qz, qw] = pose.rotation_xyzw;
-        p.message(
-            "/VMC/Ext/Tra/Pos",
-            &[
-                OscArg::Str(name),
-                OscArg::Float(px),
-                OscArg::Float(py),
-                OscArg::Float(pz),
-                OscArg::Float(qx),
-                OscArg::Float(qy),
-                OscArg::Float(qz),
-                OscArg::Float(qw),
-            ],
-        );
+        p.message("/VMC/Ext/Tra/Pos", &pose_args(name, &pose));
     }
-    // Skeleton (later): `/VMC/Ext/Root/Pos` and one `/VMC/Ext/Bone/Pos` per bone go here, from
-    // `VmcPose::from_world` of the solved root and local bone poses.
+    if let Some(sk) = &frame.skeleton {
+        skeleton_messages(sk, &mut |address, args| p.message(address, args));
+    }
     p.message("/mocap/frame", &[OscArg::Int(frame.frame_number as i32), OscArg::Int(frame.markers.len() as i32)]);
     for m in &frame.markers {
         let [x, y, z] = m.position_m.map(|c| c as f32);
         p.message("/mocap/marker", &[OscArg::Int(m.id as i32), OscArg::Float(x), OscArg::Float(y), OscArg::Float(z)]);
     }
     p.flush();
+}
+
+/// The arguments `s:name f:px f:py f:pz f:qx f:qy f:qz f:qw` of a VMC pose message.
+fn pose_args<'a>(name: &'a str, v: &VmcPose) -> [OscArg<'a>; 8] {
+    let [px, py, pz] = v.position;
+    let [qx, qy, qz, qw] = v.rotation_xyzw;
+    [
+        OscArg::Str(name),
+        OscArg::Float(px),
+        OscArg::Float(py),
+        OscArg::Float(pz),
+        OscArg::Float(qx),
+        OscArg::Float(qy),
+        OscArg::Float(qz),
+        OscArg::Float(qw),
+    ]
+}
+
+/// Unity's `HumanBodyBones` name of a skeleton joint (the simulator's and the shipped marker sets'
+/// joint names); `None` for joints a VMC avatar has no bone for (end sites).
+pub fn humanoid_bone(joint: &str) -> Option<&'static str> {
+    Some(match joint {
+        "pelvis" => "Hips",
+        "spine" => "Spine",
+        "chest" => "Chest",
+        "neck" => "Neck",
+        "head" => "Head",
+        "l_clavicle" => "LeftShoulder",
+        "l_shoulder" => "LeftUpperArm",
+        "l_elbow" => "LeftLowerArm",
+        "l_wrist" => "LeftHand",
+        "r_clavicle" => "RightShoulder",
+        "r_shoulder" => "RightUpperArm",
+        "r_elbow" => "RightLowerArm",
+        "r_wrist" => "RightHand",
+        "l_hip" => "LeftUpperLeg",
+        "l_knee" => "LeftLowerLeg",
+        "l_ankle" => "LeftFoot",
+        "l_toe" => "LeftToes",
+        "r_hip" => "RightUpperLeg",
+        "r_knee" => "RightLowerLeg",
+        "r_ankle" => "RightFoot",
+        "r_toe" => "RightToes",
+        _ => return None,
+    })
+}
+
+/// The skeleton's VMC messages: `/VMC/Ext/Root/Pos s:root` with the root joint's world pose, then
+/// `/VMC/Ext/Bone/Pos s:BONE` per joint with a humanoid bone ([`humanoid_bone`]), with its pose
+/// relative to its parent joint (position = the bone offset, rotation = the local rotation; identity
+/// in the T-pose the subject was calibrated in, which is the rest pose VMC avatars share), both
+/// converted with [`VmcPose::from_world`] (a conjugation, so it holds for local poses too).
+fn skeleton_messages(sk: &crate::live_skeleton::LiveSkeletonFrame, emit: &mut dyn FnMut(&str, &[OscArg<'_>])) {
+    let pose = |p: [f64; 3], q: [f64; 4]| VmcPose::from_world(p, q);
+    let (Some(root_p), Some(root_q)) = (sk.joints_m.first(), sk.orientations_wxyz.first()) else { return };
+    if let Some(v) = pose(*root_p, *root_q) {
+        emit("/VMC/Ext/Root/Pos", &pose_args("root", &v));
+    }
+    for (j, name) in sk.joint_names.iter().enumerate() {
+        let Some(bone) = humanoid_bone(name) else { continue };
+        let (Some(p), Some(q)) = (sk.joints_m.get(j), sk.orientations_wxyz.get(j)) else { continue };
+        let local = match sk.parents.get(j).copied().flatten() {
+            None => Some(([0.0; 3], [1.0, 0.0, 0.0, 0.0])),
+            Some(parent) => match (sk.joints_m.get(parent), sk.orientations_wxyz.get(parent)) {
+                (Some(pp), Some(pq)) => {
+                    let qp = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                        pq[0], pq[1], pq[2], pq[3],
+                    ));
+                    let qj =
+                        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+                    let offset = qp.inverse() * nalgebra::Vector3::new(p[0] - pp[0], p[1] - pp[1], p[2] - pp[2]);
+                    let r = (qp.inverse() * qj).into_inner();
+                    Some(([offset.x, offset.y, offset.z], [r.w, r.i, r.j, r.k]))
+                }
+                _ => None,
+            },
+        };
+        if let Some(v) = local.and_then(|(lp, lq)| pose(lp, lq)) {
+            emit("/VMC/Ext/Bone/Pos", &pose_args(bone, &v));
+        }
+    }
 }
 
 /// Start the server: one thread sending every frame to `cfg.target`.
@@ -664,6 +733,7 @@ mod tests {
             ],
             cameras_missing: 0,
             out_of_sync: 0,
+            skeleton: None,
         }
     }
 

@@ -1351,6 +1351,7 @@ mod tests {
             }],
             cameras_missing: 0,
             out_of_sync: 0,
+            skeleton: None,
         })
     }
 

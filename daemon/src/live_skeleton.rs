@@ -1,0 +1,239 @@
+//! The live skeleton: every reconstructed frame labelled and solved while the daemon runs.
+//!
+//! ```text
+//! Frame3D (tracks) -> Labeller (marker-set template; labels found in a T-pose, kept on track ids)
+//!   -> waiting for a still T-pose held `static-s` seconds -> calibrate_subject (bone lengths, marker
+//!      offsets) -> IkSolver, warm-started from the last frame, floor at z = 0 -> SkeletonPose per frame
+//! ```
+//!
+//! Off unless `[skeleton] markerset` is set. The performer starts each run in a T-pose (as with the
+//! commercial systems' "labelling pose"); until the subject is calibrated, frames go out without a
+//! skeleton. The live solve has no future frames, so it does not lock feet (`mocap solve` does, on the
+//! take); it keeps every end effector above the floor.
+
+use std::sync::Arc;
+
+use mocap_engine::skeleton::centres::Measurements;
+use mocap_engine::skeleton::ik::{IkOptions, IkSolver};
+use mocap_engine::skeleton::markerset::MarkerSet;
+use mocap_engine::skeleton::subject::calibrate_subject;
+use mocap_engine::skeleton::{SkeletonPose, Subject};
+use mocap_engine::track::label::{LabelParams, Labeller};
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::take::Frame3D;
+
+/// `[skeleton]`: the live skeleton solve.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct SkeletonConfig {
+    /// Marker set: a built-in name (`mocapd-sim-41`, `plug-in-gait-39`, `seed-14`) or a marker-set
+    /// file; empty = no live skeleton.
+    pub markerset: String,
+    /// Seconds of still T-pose to calibrate the subject from (0.2..=10).
+    pub static_s: f64,
+    /// Subject measurements, metres (`knee_width = 0.105`, ...), over the marker set's defaults.
+    pub measurements: std::collections::BTreeMap<String, f64>,
+}
+
+impl Default for SkeletonConfig {
+    fn default() -> Self {
+        SkeletonConfig { markerset: String::new(), static_s: 0.5, measurements: Default::default() }
+    }
+}
+
+/// One frame's skeleton, as the streams send it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveSkeletonFrame {
+    /// Joint names, skeleton order (shared by every frame of the run).
+    pub joint_names: Arc<Vec<String>>,
+    /// Parent of each joint.
+    pub parents: Arc<Vec<Option<usize>>>,
+    /// The pose.
+    pub pose: SkeletonPose,
+    /// World position of every joint, m.
+    pub joints_m: Vec<[f64; 3]>,
+    /// World orientation of every joint's segment, quaternion `[w, x, y, z]`.
+    pub orientations_wxyz: Vec<[f64; 4]>,
+    /// RMS marker fit, m.
+    pub rms_m: f64,
+}
+
+/// Where the live solve is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LiveSkeletonState {
+    /// Looking for a T-pose to label.
+    Labelling,
+    /// Labelled; waiting for the T-pose to be held long enough.
+    Calibrating,
+    /// Solving every frame.
+    Solving,
+}
+
+/// The calibrated subject and its solver.
+struct Solving {
+    solver: IkSolver,
+    subject: Subject,
+    names: Arc<Vec<String>>,
+    parents: Arc<Vec<Option<usize>>>,
+}
+
+/// The live solve of one run.
+pub struct LiveSkeleton {
+    set: MarkerSet,
+    measurements: Measurements,
+    static_frames_needed: usize,
+    static_attempt_every: u64,
+    labeller: Labeller,
+    static_frames: Vec<Vec<Option<Point3<f64>>>>,
+    solver: Option<Solving>,
+    last: Option<SkeletonPose>,
+    state: LiveSkeletonState,
+    /// Frames solved.
+    pub frames_solved: u64,
+    /// Why calibration failed last (kept for the run summary).
+    pub last_error: Option<String>,
+}
+
+impl LiveSkeleton {
+    /// The live solve for `config` at `rate_hz`; `None` when `config.markerset` is empty.
+    pub fn new(config: &SkeletonConfig, rate_hz: f64) -> Result<Option<LiveSkeleton>, String> {
+        if config.markerset.trim().is_empty() {
+            return Ok(None);
+        }
+        if !(0.2..=10.0).contains(&config.static_s) {
+            return Err(format!("[skeleton] static-s = {}: allowed 0.2..=10 s", config.static_s));
+        }
+        let set = crate::solve::load_markerset(&config.markerset)?;
+        let measurements =
+            Measurements { values: config.measurements.clone().into_iter().collect() }.over_defaults(&set);
+        let labeller = Labeller::new(crate::solve::label_template(&set), LabelParams::default());
+        Ok(Some(LiveSkeleton {
+            set,
+            measurements,
+            static_frames_needed: ((config.static_s * rate_hz).round() as usize).max(5),
+            static_attempt_every: ((rate_hz / 10.0).round() as u64).max(1),
+            labeller,
+            static_frames: Vec::new(),
+            solver: None,
+            last: None,
+            state: LiveSkeletonState::Labelling,
+            frames_solved: 0,
+            last_error: None,
+        }))
+    }
+
+    /// Where the solve is.
+    pub fn state(&self) -> LiveSkeletonState {
+        self.state
+    }
+
+    /// The marker set.
+    pub fn markerset(&self) -> &MarkerSet {
+        &self.set
+    }
+
+    /// Label and (once calibrated) solve one frame. Returns per point of `frame` its marker index,
+    /// and the skeleton when solved.
+    pub fn process(&mut self, frame: &Frame3D) -> (Vec<Option<usize>>, Option<LiveSkeletonFrame>) {
+        // Until labelled, a static fit is tried ten times a second rather than on every frame: each
+        // try costs 5-14 ms (the labeller's figures), more than a 120 Hz frame's budget.
+        if !self.labeller.is_initialised() && frame.tick % self.static_attempt_every != 0 {
+            return (vec![None; frame.points.len()], None);
+        }
+        let points: Vec<(u32, Point3<f64>)> =
+            frame.points.iter().map(|p| (p.track, Point3::from(p.position_m))).collect();
+        let labels = self.labeller.update(frame.tick, &points);
+        if !self.labeller.is_initialised() {
+            return (labels, None);
+        }
+        let mut observed = vec![None; self.set.markers.len()];
+        for ((_, p), label) in points.iter().zip(&labels) {
+            if let Some(slot) = label.and_then(|m| observed.get_mut(m)) {
+                *slot = Some(*p);
+            }
+        }
+        if self.solver.is_none() {
+            self.state = LiveSkeletonState::Calibrating;
+            self.collect_static(observed);
+            return (labels, None);
+        }
+        let Some(Solving { solver, subject, names, parents }) = self.solver.as_mut() else { return (labels, None) };
+        match solver.solve(&observed, None, self.last.as_ref(), &[]) {
+            Ok(result) => {
+                let world = subject.skeleton.forward(&result.pose);
+                self.frames_solved += 1;
+                let frame = LiveSkeletonFrame {
+                    joint_names: names.clone(),
+                    parents: parents.clone(),
+                    joints_m: world.iter().map(|w| [w.translation.x, w.translation.y, w.translation.z]).collect(),
+                    orientations_wxyz: world
+                        .iter()
+                        .map(|w| {
+                            let q = w.rotation.into_inner();
+                            [q.w, q.i, q.j, q.k]
+                        })
+                        .collect(),
+                    rms_m: result.rms_m,
+                    pose: result.pose.clone(),
+                };
+                self.last = Some(result.pose);
+                (labels, Some(frame))
+            }
+            Err(e) => {
+                self.last_error = Some(e.to_string());
+                (labels, None)
+            }
+        }
+    }
+
+    /// Keep the frames of a still T-pose; calibrate once enough are held.
+    fn collect_static(&mut self, observed: Vec<Option<Point3<f64>>>) {
+        let enough = (self.set.markers.len() * 4).div_ceil(5).max(3);
+        if observed.iter().flatten().count() < enough {
+            self.static_frames.clear();
+            return;
+        }
+        if let Some(first) = self.static_frames.first() {
+            let mut moved: Vec<f64> =
+                first.iter().zip(&observed).filter_map(|(a, b)| Some((b.as_ref()? - a.as_ref()?).norm())).collect();
+            moved.sort_by(f64::total_cmp);
+            // The same stillness test as `mocap solve` (median under 5 mm, none over 20 mm).
+            let still =
+                moved.len() >= enough && moved[moved.len() / 2] <= 0.005 && moved.last().is_none_or(|&m| m <= 0.02);
+            if !still {
+                self.static_frames.clear();
+            }
+        }
+        self.static_frames.push(observed);
+        if self.static_frames.len() < self.static_frames_needed {
+            return;
+        }
+        match calibrate_subject(&self.set, &self.measurements, &self.static_frames, &[]) {
+            Ok((subject, _report)) => {
+                let options = IkOptions { floor_z_m: Some(0.0), ..IkOptions::default() };
+                match IkSolver::new(&subject, options) {
+                    Ok(solver) => {
+                        let names = Arc::new(subject.skeleton.joints.iter().map(|j| j.name.clone()).collect());
+                        let parents = Arc::new(subject.skeleton.joints.iter().map(|j| j.parent).collect());
+                        tracing::info!(
+                            "live skeleton: subject calibrated from {} static frames ({} joints)",
+                            self.static_frames.len(),
+                            subject.skeleton.len()
+                        );
+                        self.solver = Some(Solving { solver, subject, names, parents });
+                        self.state = LiveSkeletonState::Solving;
+                    }
+                    Err(e) => self.last_error = Some(e.to_string()),
+                }
+            }
+            Err(e) => {
+                self.last_error = Some(e.to_string());
+                tracing::warn!("live skeleton: subject calibration failed ({e}); holding the T-pose again retries");
+            }
+        }
+        self.static_frames.clear();
+    }
+}
