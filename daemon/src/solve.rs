@@ -216,6 +216,7 @@ fn read_take_trial(dir: &Path, set: &MarkerSet) -> Result<Trial, String> {
     let (t0, t1) = (first.tick, last.tick);
     let count = usize::try_from(t1 - t0 + 1).map_err(|_| "the take spans too many ticks".to_string())?;
     let mut labeller = Labeller::new(label_template(set), LabelParams::default());
+    let attempt_every = ((take.meta.frame_rate_hz / 10.0).round() as u64).max(1);
     let mut out = vec![vec![None; set.markers.len()]; count];
     let mut initialised_at = None;
     let mut by_tick = frames.iter().peekable();
@@ -230,6 +231,11 @@ fn read_take_trial(dir: &Path, set: &MarkerSet) -> Result<Trial, String> {
                 points.extend(fr.points.iter().map(|p| (p.track, Point3::from(p.position_m))));
             }
             by_tick.next();
+        }
+        // Until labelled, a T-pose fit (5-14 ms a try) every tenth of a second, not every frame: a take
+        // with no T-pose then fails in seconds, not minutes.
+        if !labeller.is_initialised() && tick % attempt_every != 0 {
+            continue;
         }
         let labels = labeller.update(tick, &points);
         if initialised_at.is_none() && labeller.is_initialised() {
