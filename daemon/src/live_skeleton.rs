@@ -50,7 +50,9 @@ pub struct LiveSkeletonFrame {
     pub joint_names: Arc<Vec<String>>,
     /// Parent of each joint.
     pub parents: Arc<Vec<Option<usize>>>,
-    /// The pose.
+    /// Each joint's rest offset in its parent's segment frame, m (its bone; zero for the root).
+    pub offsets_m: Arc<Vec<[f64; 3]>>,
+    /// The pose (local rotations relative to the parents).
     pub pose: SkeletonPose,
     /// World position of every joint, m.
     pub joints_m: Vec<[f64; 3]>,
@@ -78,6 +80,7 @@ struct Solving {
     subject: Subject,
     names: Arc<Vec<String>>,
     parents: Arc<Vec<Option<usize>>>,
+    offsets: Arc<Vec<[f64; 3]>>,
 }
 
 /// The live solve of one run.
@@ -160,7 +163,9 @@ impl LiveSkeleton {
             self.collect_static(observed);
             return (labels, None);
         }
-        let Some(Solving { solver, subject, names, parents }) = self.solver.as_mut() else { return (labels, None) };
+        let Some(Solving { solver, subject, names, parents, offsets }) = self.solver.as_mut() else {
+            return (labels, None);
+        };
         match solver.solve(&observed, None, self.last.as_ref(), &[]) {
             Ok(result) => {
                 let world = subject.skeleton.forward(&result.pose);
@@ -168,6 +173,7 @@ impl LiveSkeleton {
                 let frame = LiveSkeletonFrame {
                     joint_names: names.clone(),
                     parents: parents.clone(),
+                    offsets_m: offsets.clone(),
                     joints_m: world.iter().map(|w| [w.translation.x, w.translation.y, w.translation.z]).collect(),
                     orientations_wxyz: world
                         .iter()
@@ -191,21 +197,14 @@ impl LiveSkeleton {
 
     /// Keep the frames of a still T-pose; calibrate once enough are held.
     fn collect_static(&mut self, observed: Vec<Option<Point3<f64>>>) {
-        let enough = (self.set.markers.len() * 4).div_ceil(5).max(3);
-        if observed.iter().flatten().count() < enough {
+        let needed = crate::solve::static_markers_needed(self.set.markers.len());
+        if observed.iter().flatten().count() < needed {
             self.static_frames.clear();
             return;
         }
-        if let Some(first) = self.static_frames.first() {
-            let mut moved: Vec<f64> =
-                first.iter().zip(&observed).filter_map(|(a, b)| Some((b.as_ref()? - a.as_ref()?).norm())).collect();
-            moved.sort_by(f64::total_cmp);
-            // The same stillness test as `mocap solve` (median under 5 mm, none over 20 mm).
-            let still =
-                moved.len() >= enough && moved[moved.len() / 2] <= 0.005 && moved.last().is_none_or(|&m| m <= 0.02);
-            if !still {
-                self.static_frames.clear();
-            }
+        // The same stillness test as `mocap solve`'s.
+        if self.static_frames.first().is_some_and(|first| !crate::solve::still_since(first, &observed, needed)) {
+            self.static_frames.clear();
         }
         self.static_frames.push(observed);
         if self.static_frames.len() < self.static_frames_needed {
@@ -218,12 +217,13 @@ impl LiveSkeleton {
                     Ok(solver) => {
                         let names = Arc::new(subject.skeleton.joints.iter().map(|j| j.name.clone()).collect());
                         let parents = Arc::new(subject.skeleton.joints.iter().map(|j| j.parent).collect());
+                        let offsets = Arc::new(subject.skeleton.joints.iter().map(|j| j.offset_m.into()).collect());
                         tracing::info!(
                             "live skeleton: subject calibrated from {} static frames ({} joints)",
                             self.static_frames.len(),
                             subject.skeleton.len()
                         );
-                        self.solver = Some(Solving { solver, subject, names, parents });
+                        self.solver = Some(Solving { solver, subject, names, parents, offsets });
                         self.state = LiveSkeletonState::Solving;
                     }
                     Err(e) => self.last_error = Some(e.to_string()),

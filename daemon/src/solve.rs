@@ -270,16 +270,6 @@ fn read_take_trial(dir: &Path, set: &MarkerSet) -> Result<Trial, String> {
     })
 }
 
-/// Metres per unit of a C3D `POINT:UNITS` string.
-fn unit_scale(units: &str) -> Result<f64, String> {
-    match units.trim().to_ascii_lowercase().as_str() {
-        "mm" | "" => Ok(1e-3),
-        "cm" => Ok(1e-2),
-        "m" => Ok(1.0),
-        other => Err(format!("POINT:UNITS `{other}` is not mm, cm or m")),
-    }
-}
-
 /// The up axis of a C3D file from `POINT:Y_SCREEN` (`+Z` when absent: Vicon's and Qualisys's habit).
 fn c3d_up_axis(file: &C3dFile) -> String {
     file.groups
@@ -297,7 +287,9 @@ fn c3d_up_axis(file: &C3dFile) -> String {
 fn read_c3d_trial(path: &Path, set: &MarkerSet) -> Result<Trial, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let file = read_c3d(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-    let scale = unit_scale(&file.point_units).map_err(|e| format!("{}: {e}", path.display()))?;
+    let scale = file
+        .metres_per_unit()
+        .ok_or_else(|| format!("{}: POINT:UNITS `{}` is not mm, cm or m", path.display(), file.point_units.trim()))?;
     // To Z up: a Y-up file is turned +90 degrees about x, (x, y, z) -> (x, -z, y).
     let y_up = c3d_up_axis(&file) == "+Y";
     // Per marker of the set, the file's point that carries it.
@@ -335,32 +327,34 @@ fn read_c3d_trial(path: &Path, set: &MarkerSet) -> Result<Trial, String> {
     Ok(Trial { frames, rate_hz, first_tick: None, labelling: None })
 }
 
+/// Labelled markers a static frame needs: four fifths of the set's, at least 3.
+pub fn static_markers_needed(markers: usize) -> usize {
+    (markers * 4).div_ceil(5).max(3)
+}
+
+/// Whether `frame` is still against `first`: at least `needed` markers seen in both, their median
+/// displacement under 5 mm and none over 20 mm (a performer holding a T-pose sways a few mm, and
+/// frame-to-frame noise rules out a speed test).
+pub fn still_since(first: &[Option<Point3<f64>>], frame: &[Option<Point3<f64>>], needed: usize) -> bool {
+    let mut moved: Vec<f64> =
+        first.iter().zip(frame).filter_map(|(a, b)| Some((b.as_ref()? - a.as_ref()?).norm())).collect();
+    if moved.len() < needed {
+        return false;
+    }
+    moved.sort_by(f64::total_cmp);
+    moved[moved.len() / 2] <= 0.005 && moved.last().is_none_or(|&m| m <= 0.02)
+}
+
 /// The static frames at the start of a trial: from the first frame with most markers labelled, while
-/// the labelled markers stay near where they were in it (median displacement under 5 mm, none over
-/// 20 mm: a performer holding a T-pose sways a few mm, and frame-to-frame noise rules out a speed
-/// test), at most 2 s.
+/// the markers stay still against it ([`still_since`]), at most 2 s.
 pub fn leading_static_frames(trial: &Trial) -> Vec<Vec<Option<Point3<f64>>>> {
-    let markers = trial.frames.first().map_or(0, Vec::len);
-    let enough = (markers * 4).div_ceil(5).max(3);
-    let Some(start) = trial.frames.iter().position(|f| f.iter().flatten().count() >= enough) else {
+    let needed = static_markers_needed(trial.frames.first().map_or(0, Vec::len));
+    let Some(start) = trial.frames.iter().position(|f| f.iter().flatten().count() >= needed) else {
         return Vec::new();
     };
     let first = &trial.frames[start];
     let max_frames = (2.0 * trial.rate_hz).round() as usize;
-    let mut out = Vec::new();
-    for frame in &trial.frames[start..] {
-        let mut moved: Vec<f64> =
-            first.iter().zip(frame).filter_map(|(a, b)| Some((b.as_ref()? - a.as_ref()?).norm())).collect();
-        if moved.len() < enough || out.len() >= max_frames {
-            break;
-        }
-        moved.sort_by(f64::total_cmp);
-        if moved[moved.len() / 2] > 0.005 || moved.last().is_some_and(|&m| m > 0.02) {
-            break;
-        }
-        out.push(frame.clone());
-    }
-    out
+    trial.frames[start..].iter().take(max_frames).take_while(|f| still_since(first, f, needed)).cloned().collect()
 }
 
 fn stats(values: &[f64]) -> Stats {

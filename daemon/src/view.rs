@@ -91,11 +91,8 @@ pub fn load(path: &Path, asf: Option<&Path>) -> Result<Motion, ViewError> {
         "c3d" => {
             let bytes = std::fs::read(path).map_err(|e| ViewError::Input(format!("cannot read {name}: {e}")))?;
             let f = c3d::read_c3d(&bytes).map_err(|e| ViewError::Input(format!("{name}: {e}")))?;
-            let scale = match f.point_units.trim().to_ascii_lowercase().as_str() {
-                "m" => 1.0,
-                "cm" => 0.01,
-                _ => 0.001,
-            };
+            // An unknown unit is drawn as millimetres (the C3D default).
+            let scale = f.metres_per_unit().unwrap_or(1e-3);
             let frames = f
                 .frames
                 .iter()

@@ -346,35 +346,26 @@ pub fn humanoid_bone(joint: &str) -> Option<&'static str> {
 
 /// The skeleton's VMC messages: `/VMC/Ext/Root/Pos s:root` with the root joint's world pose, then
 /// `/VMC/Ext/Bone/Pos s:BONE` per joint with a humanoid bone ([`humanoid_bone`]), with its pose
-/// relative to its parent joint (position = the bone offset, rotation = the local rotation; identity
+/// relative to its parent joint (position = the bone's rest offset, rotation = the local rotation; identity
 /// in the T-pose the subject was calibrated in, which is the rest pose VMC avatars share), both
 /// converted with [`VmcPose::from_world`] (a conjugation, so it holds for local poses too).
 fn skeleton_messages(sk: &crate::live_skeleton::LiveSkeletonFrame, emit: &mut dyn FnMut(&str, &[OscArg<'_>])) {
-    let pose = |p: [f64; 3], q: [f64; 4]| VmcPose::from_world(p, q);
     let (Some(root_p), Some(root_q)) = (sk.joints_m.first(), sk.orientations_wxyz.first()) else { return };
-    if let Some(v) = pose(*root_p, *root_q) {
+    if let Some(v) = VmcPose::from_world(*root_p, *root_q) {
         emit("/VMC/Ext/Root/Pos", &pose_args("root", &v));
     }
     for (j, name) in sk.joint_names.iter().enumerate() {
         let Some(bone) = humanoid_bone(name) else { continue };
-        let (Some(p), Some(q)) = (sk.joints_m.get(j), sk.orientations_wxyz.get(j)) else { continue };
-        let local = match sk.parents.get(j).copied().flatten() {
-            None => Some(([0.0; 3], [1.0, 0.0, 0.0, 0.0])),
-            Some(parent) => match (sk.joints_m.get(parent), sk.orientations_wxyz.get(parent)) {
-                (Some(pp), Some(pq)) => {
-                    let qp = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                        pq[0], pq[1], pq[2], pq[3],
-                    ));
-                    let qj =
-                        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-                    let offset = qp.inverse() * nalgebra::Vector3::new(p[0] - pp[0], p[1] - pp[1], p[2] - pp[2]);
-                    let r = (qp.inverse() * qj).into_inner();
-                    Some(([offset.x, offset.y, offset.z], [r.w, r.i, r.j, r.k]))
-                }
-                _ => None,
-            },
+        // The bone's pose in its parent's frame: its rest offset and its local rotation (the root's
+        // world pose went in Root/Pos, so its bone is the identity).
+        let (offset, rotation) = match (sk.offsets_m.get(j), sk.pose.rotations.get(j)) {
+            (Some(offset), Some(r)) if sk.parents.get(j).copied().flatten().is_some() => {
+                let q = r.into_inner();
+                (*offset, [q.w, q.i, q.j, q.k])
+            }
+            _ => ([0.0; 3], [1.0, 0.0, 0.0, 0.0]),
         };
-        if let Some(v) = local.and_then(|(lp, lq)| pose(lp, lq)) {
+        if let Some(v) = VmcPose::from_world(offset, rotation) {
             emit("/VMC/Ext/Bone/Pos", &pose_args(bone, &v));
         }
     }

@@ -278,6 +278,17 @@ impl C3dFile {
         self.groups.retain(|g| !g.name.eq_ignore_ascii_case("EVENT"));
     }
 
+    /// Metres per unit of [`C3dFile::point_units`]: `mm` (and an empty string, the common default),
+    /// `cm`, `m`, any case; `None` for anything else.
+    pub fn metres_per_unit(&self) -> Option<f64> {
+        match self.point_units.trim().to_ascii_lowercase().as_str() {
+            "mm" | "" => Some(1e-3),
+            "cm" => Some(1e-2),
+            "m" => Some(1.0),
+            _ => None,
+        }
+    }
+
     /// Whether [`C3dFile::groups`] carries the `EVENT` group's own events (`EVENT:USED`).
     fn groups_carry_events(&self) -> bool {
         self.groups

@@ -483,17 +483,8 @@ pub fn apply_with_progress(
     if n == 0 {
         return Err(BandsError::Empty);
     }
-    let width = bvh.channel_count();
-    for (frame, row) in bvh.frames.iter().enumerate() {
-        if row.len() != width {
-            return Err(BandsError::BadFrame {
-                frame,
-                what: format!("{} values, the hierarchy has {width}", row.len()),
-            });
-        }
-        if let Some(v) = row.iter().find(|v| !v.is_finite()) {
-            return Err(BandsError::BadFrame { frame, what: format!("value {v} is not finite") });
-        }
+    if let Some((frame, what)) = super::bad_frame(bvh) {
+        return Err(BandsError::BadFrame { frame, what });
     }
     let max = band_count(n);
     let bands = options.bands.unwrap_or(max);

@@ -18,3 +18,15 @@ pub mod metric;
 pub mod retarget;
 pub mod rotation;
 pub mod warp;
+
+/// The first frame row of `bvh` that an edit cannot work on: `(frame, what is wrong)` for a row whose
+/// width is not the hierarchy's channel count or that holds a non-finite value.
+pub(crate) fn bad_frame(bvh: &crate::formats::bvh::Bvh) -> Option<(usize, String)> {
+    let width = bvh.channel_count();
+    bvh.frames.iter().enumerate().find_map(|(frame, row)| {
+        if row.len() != width {
+            return Some((frame, format!("{} values, the hierarchy has {width}", row.len())));
+        }
+        row.iter().find(|v| !v.is_finite()).map(|v| (frame, format!("value {v} is not finite")))
+    })
+}

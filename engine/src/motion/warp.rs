@@ -576,17 +576,8 @@ pub fn warp_with_progress(
     if n == 0 {
         return Err(WarpError::Empty);
     }
-    let width = bvh.channel_count();
-    for (frame, row) in bvh.frames.iter().enumerate() {
-        if row.len() != width {
-            return Err(WarpError::BadFrame {
-                frame,
-                what: format!("{} values, the hierarchy has {width}", row.len()),
-            });
-        }
-        if let Some(v) = row.iter().find(|v| !v.is_finite()) {
-            return Err(WarpError::BadFrame { frame, what: format!("value {v} is not finite") });
-        }
+    if let Some((frame, what)) = super::bad_frame(bvh) {
+        return Err(WarpError::BadFrame { frame, what });
     }
     if let Outside::Fade { frames } = options.outside {
         if !(frames.is_finite() && frames >= 1.0) {
