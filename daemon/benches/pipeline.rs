@@ -5,11 +5,14 @@
 //!   correspondence + triangulation + tracking + labelling against the `mocapd-sim-41` marker set
 //!   (the labeller initialised from the T-pose that starts the walk). Besides criterion's mean, every
 //!   frame of a 20 s walk is timed on its own and p50 / p99 / max printed (target: p99 <= 1 ms on one
-//!   core);
+//!   core), by the wall clock and by the thread's CPU time (which the scheduler's preemption on a
+//!   busy machine does not inflate), seeded from the tracks (the default) and with the full search;
 //! - `sim_render_8cam_tick`: the simulator's own rendering.
 //!
 //! Run: `cargo bench -p mocapd --bench pipeline`. Figures go to BENCHMARKS.md.
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
+// One unsafe block: `clock_gettime` for the thread CPU time (see `thread_cpu_ms`).
+#![allow(unsafe_code)]
 
 use std::time::Instant;
 
@@ -57,6 +60,17 @@ fn frame_sets_60(stage: &Stage, ticks: u64) -> Vec<FrameSet> {
     sets
 }
 
+/// CPU time of the calling thread, ms (`CLOCK_THREAD_CPUTIME_ID`): unlike the wall clock, it does
+/// not count the time the scheduler gives other processes, so per-frame figures stay meaningful on a
+/// shared machine.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec; the clock id is a constant the kernel knows.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID)");
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
@@ -64,21 +78,28 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 /// Every frame of the 60-marker walk timed on its own (after the labeller has initialised from the
 /// T-pose), p50 / p99 / max printed.
 fn time_each_frame(stage: &Stage, sets: &[FrameSet], cfg: &mocapd::config::Config) {
+    let seeding = if cfg.reconstruction.seed_from_tracks { "seeded from the tracks" } else { "full search" };
     let set = mocapd::solve::load_markerset("mocapd-sim-41").unwrap();
     let mut labeller = Labeller::new(mocapd::solve::label_template(&set), LabelParams::default());
     let mut pipeline =
         LivePipeline::new(&stage.calibration(), cfg.reconstruction, cfg.tracking, stage.config().rate_hz);
     let mut times = Vec::with_capacity(sets.len());
+    let mut label_times = Vec::with_capacity(sets.len());
+    let mut cpu_times = Vec::with_capacity(sets.len());
     let (mut points, mut labelled) = (0usize, 0usize);
     for s in sets {
         let was_initialised = labeller.is_initialised();
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), thread_cpu_ms());
         let f = pipeline.process(s);
         let pts: Vec<(u32, Point3<f64>)> = f.points.iter().map(|p| (p.track, Point3::from(p.position_m))).collect();
+        let t1 = Instant::now();
         let labels = labeller.update(f.tick, &pts);
         let dt = t0.elapsed().as_secs_f64() * 1e3;
+        let cpu = thread_cpu_ms() - c0;
         if was_initialised {
             times.push(dt);
+            cpu_times.push(cpu);
+            label_times.push(t1.elapsed().as_secs_f64() * 1e3);
             points += pts.len();
             labelled += labels.iter().flatten().count();
         }
@@ -86,14 +107,23 @@ fn time_each_frame(stage: &Stage, sets: &[FrameSet], cfg: &mocapd::config::Confi
     assert!(!times.is_empty(), "the labeller never initialised from the T-pose");
     let mut sorted = times.clone();
     sorted.sort_by(f64::total_cmp);
+    label_times.sort_by(f64::total_cmp);
+    cpu_times.sort_by(f64::total_cmp);
     eprintln!(
-        "8 cameras x 60 markers, correspondence + triangulation + tracking + labelling, {} frames: p50 {:.3} ms, \
-         p99 {:.3} ms, max {:.3} ms, mean {:.3} ms; {:.1} points and {:.1} labels per frame",
+        "8 cameras x 60 markers ({seeding}), correspondence + triangulation + tracking + labelling, {} frames: \
+         wall clock p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms, mean {:.3} ms; thread CPU time p50 {:.3} ms, \
+         p99 {:.3} ms, max {:.3} ms (labelling alone: p50 {:.3} ms, p99 {:.3} ms); {:.1} points and {:.1} labels \
+         per frame",
         times.len(),
         percentile(&sorted, 0.5),
         percentile(&sorted, 0.99),
         sorted[sorted.len() - 1],
         times.iter().sum::<f64>() / times.len() as f64,
+        percentile(&cpu_times, 0.5),
+        percentile(&cpu_times, 0.99),
+        cpu_times[cpu_times.len() - 1],
+        percentile(&label_times, 0.5),
+        percentile(&label_times, 0.99),
         points as f64 / times.len() as f64,
         labelled as f64 / times.len() as f64,
     );
@@ -139,6 +169,9 @@ fn bench(c: &mut Criterion) {
     let stage60 = Stage::new(StageConfig { t_pose_s: 1.5, ..StageConfig::default() }).unwrap();
     let sets60 = frame_sets_60(&stage60, 20 * 120);
     time_each_frame(&stage60, &sets60, &cfg);
+    let mut unseeded = cfg.clone();
+    unseeded.reconstruction.seed_from_tracks = false;
+    time_each_frame(&stage60, &sets60, &unseeded);
     // Criterion's own loop: frames in walk order; at the end of the walk a fresh pipeline and
     // labeller are initialised on the T-pose again, outside the timed part.
     let set = mocapd::solve::load_markerset("mocapd-sim-41").unwrap();

@@ -59,6 +59,9 @@ pub struct Config {
     /// Tuning of the marker rigid-body solver (`[rigid-tracking]`).
     #[serde(default)]
     pub rigid_tracking: mocap_engine::track::rigid::RigidParams,
+    /// Labels from active markers' blinking codes (`[active-markers]`, off by default).
+    #[serde(default)]
+    pub active_markers: crate::active_markers::ActiveMarkersConfig,
 }
 
 /// `[control]`: the control API.
@@ -151,6 +154,9 @@ pub enum SyncMode {
     Genlock,
     /// By kernel timestamp, with 2D interpolation (free-running cameras).
     Timestamps,
+    /// As `Timestamps`, after each camera's stamp offset is estimated from the images
+    /// (`[acquisition.estimate]`; see `daemon/src/freerun.rs`).
+    Estimate,
 }
 
 /// Stage kinds.
@@ -178,6 +184,9 @@ pub struct AcquisitionConfig {
     /// (`[acquisition.resample]`: `interpolation` = `quadratic` | `linear` | `nearest`, `gate-px`,
     /// `clock-window`, `max-distance-frames`).
     pub resample: mocap_engine::reconstruct::resample::ResampleParams,
+    /// Free-running cameras with untrusted stamps (`[stage] sync = "estimate"`): how their offsets
+    /// are estimated (`[acquisition.estimate]`).
+    pub estimate: crate::freerun::EstimateConfig,
 }
 
 impl Default for AcquisitionConfig {
@@ -188,6 +197,7 @@ impl Default for AcquisitionConfig {
             sync_tolerance_ms: 1.0,
             rate_band_pct: 1.0,
             resample: mocap_engine::reconstruct::resample::ResampleParams::default(),
+            estimate: crate::freerun::EstimateConfig::default(),
         }
     }
 }
@@ -299,6 +309,7 @@ impl Config {
 
     fn check(&self) -> Result<(), String> {
         self.sim.validate().map_err(|e| format!("[sim] {e}"))?;
+        self.acquisition.estimate.validate()?;
         if self.acquisition.queue_capacity < 4 {
             return Err("[acquisition] queue-capacity must be at least 4".into());
         }
@@ -316,6 +327,7 @@ impl Config {
         }
         self.detection.validate()?;
         crate::pipeline::check_rigid_bodies(&self.rigid_body, &self.rigid_tracking)?;
+        self.active_markers.check()?;
         if self.control.tcp.is_some() && self.control.token_file.is_none() {
             return Err("[control] tcp needs token-file (the bearer token clients must send)".into());
         }

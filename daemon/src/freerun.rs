@@ -19,18 +19,117 @@
 //! `clock-window` frames: robust to jitter, dropped frames and a wild stamp) is compared with the
 //! configured rate; leaving the band `rate +- rate-band-pct %` logs a warning and counts one
 //! [`FreeRunStats::rate_warnings`]; coming back logs it too.
+//!
+//! **Offsets estimated from the images** (`[stage] sync = "estimate"`, settings in
+//! `[acquisition.estimate]`, [`EstimateConfig`]): for cameras whose stamps are each late by an
+//! unknown constant (a USB stack stamping at the end of a transfer). The first `window-s` seconds of
+//! frames (from the first camera frame) are kept, not assembled; then the offsets are estimated on a
+//! thread of their own ([`mocap_engine::reconstruct::sync`]: the epipolar residual of the 2D
+//! trajectories against the calibration by default, or a flash, or cross-correlated 2D speeds),
+//! logged, and every kept frame is replayed with its stamp corrected (`stamp - offset`), so the
+//! sets of the window are assembled too (late by the window plus the estimate's time: the one
+//! price). From then on it runs as `"timestamps"` on the corrected stamps. Camera slot 0 is the
+//! reference (offset 0): a latency common to all cameras is invisible in the images. A failed
+//! estimate is logged and counted, and the stamps are used as they are. With `reestimate-s` > 0 the
+//! offsets are estimated again on each later window of that length (corrected frames; the residual
+//! offsets are added) and applied when a camera's changed by more than a tenth of a frame (its 2D
+//! history is restarted: a few sets without its interpolation). The figures (measured rates, rate
+//! warnings per camera, offsets) are in [`FreeRunReport`], shared with the metrics listener.
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::{mpsc, Arc, Mutex, PoisonError};
 
 use mocap_drivers::{Centroid, CentroidFrame, DeviceIndex, HostTime};
-use mocap_engine::reconstruct::resample::{CameraResampler, ResampleParams};
+use mocap_engine::camera::CameraModel;
+use mocap_engine::reconstruct::resample::{CameraFrame2D, CameraResampler, ResampleParams};
+use mocap_engine::reconstruct::sync::{
+    estimate_offsets_epipolar, estimate_offsets_flash, estimate_offsets_speed, CameraOffset, EpipolarSyncParams,
+    FlashFrame, FlashParams, SyncMethod,
+};
 use nalgebra::Point2;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::core::{FrameSet, View};
+use crate::metrics::{Exposition, Labels};
+
+/// `[acquisition.estimate]`: camera offsets estimated from the images (`[stage] sync = "estimate"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct EstimateConfig {
+    /// Seconds of frames the estimate uses (from the first camera frame).
+    pub window_s: f64,
+    /// `epipolar` (calibrated cameras: the residual of 2D trajectories against the epipolar
+    /// geometry), `flash` (a flash all cameras see in the window), `speed` (cross-correlated 2D
+    /// speeds: uncalibrated, weak).
+    pub method: SyncMethod,
+    /// Offsets searched either way, frames.
+    pub search_frames: f64,
+    /// Scale of the epipolar method's robust loss, pixels.
+    pub robust_px: f64,
+    /// The cameras' exposure, us (flash method: the onset within the exposure).
+    pub exposure_us: f64,
+    /// How long a flash lasts, s (flash method; 0 = unknown).
+    pub flash_duration_s: f64,
+    /// A frame whose largest blob is at least this large, pixels, is lit by a flash.
+    pub flash_min_area_px: f64,
+    /// Estimate again every this many seconds on the corrected frames (0 = once).
+    pub reestimate_s: f64,
+}
+
+impl Default for EstimateConfig {
+    fn default() -> Self {
+        EstimateConfig {
+            window_s: 2.0,
+            method: SyncMethod::Epipolar,
+            search_frames: 1.5,
+            robust_px: 1.5,
+            exposure_us: 1000.0,
+            flash_duration_s: 0.05,
+            flash_min_area_px: 1000.0,
+            reestimate_s: 0.0,
+        }
+    }
+}
+
+impl EstimateConfig {
+    /// Range checks; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
+        let checks = [
+            ("window-s", self.window_s, 0.25, 60.0),
+            ("search-frames", self.search_frames, 0.1, 20.0),
+            ("robust-px", self.robust_px, 0.01, 100.0),
+            ("exposure-us", self.exposure_us, 1.0, 1e6),
+            ("flash-duration-s", self.flash_duration_s, 0.0, 10.0),
+            ("flash-min-area-px", self.flash_min_area_px, 1.0, 1e8),
+            ("reestimate-s", self.reestimate_s, 0.0, 86_400.0),
+        ];
+        for (key, v, lo, hi) in checks {
+            if !within(v, lo, hi) {
+                return Err(format!("[acquisition.estimate] {key} = {v}: allowed {lo}..={hi}"));
+            }
+        }
+        if self.reestimate_s > 0.0 && self.reestimate_s < self.window_s {
+            return Err(format!(
+                "[acquisition.estimate] reestimate-s = {} is shorter than window-s = {}: use 0 (once) or at least the window",
+                self.reestimate_s, self.window_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What `sync = "estimate"` needs: its settings and the cameras' calibration (slot order).
+#[derive(Debug, Clone)]
+pub struct EstimateSetup {
+    /// The settings.
+    pub config: EstimateConfig,
+    /// The calibrated cameras, in slot order (the epipolar method's geometry).
+    pub cameras: Vec<CameraModel>,
+}
 
 /// Settings of the free-running assembly.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct FreeRunSettings {
     /// The common frame clock's rate, Hz (the stage rate), and every camera's configured rate.
     pub rate_hz: f64,
@@ -42,6 +141,8 @@ pub struct FreeRunSettings {
     pub rate_band_pct: f64,
     /// Resampling.
     pub resample: ResampleParams,
+    /// Offsets estimated from the images (`sync = "estimate"`); `None`: the stamps are trusted.
+    pub estimate: Option<EstimateSetup>,
 }
 
 /// Frames a camera's clock fit must hold before its rate is judged (half a second at 120 Hz).
@@ -92,6 +193,10 @@ struct CameraState {
     meta: VecDeque<FrameMeta>,
     measured_hz: Option<f64>,
     out_of_band: bool,
+    rate_warnings: u64,
+    /// Subtracted from its stamps, ns.
+    offset_ns: i64,
+    offset: Option<CameraOffset>,
 }
 
 /// Kept frame metadata per camera (as many as the resampler keeps frames).
@@ -105,8 +210,151 @@ impl CameraState {
             meta: VecDeque::new(),
             measured_hz: None,
             out_of_band: false,
+            rate_warnings: 0,
+            offset_ns: 0,
+            offset: None,
         }
     }
+}
+
+/// One camera's figures in a [`FreeRunReport`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CameraReport {
+    /// The camera.
+    pub device: DeviceIndex,
+    /// Its measured frame rate, Hz.
+    pub measured_hz: Option<f64>,
+    /// Whether it is outside its rate band now.
+    pub out_of_band: bool,
+    /// Times its rate left the band.
+    pub rate_warnings: u64,
+    /// Its estimated time offset (`sync = "estimate"`), applied to its stamps.
+    pub offset: Option<CameraOffset>,
+}
+
+/// The free-running figures shared with the metrics listener and the run summary.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct FreeRunReport {
+    /// Per camera, slot order.
+    pub cameras: Vec<CameraReport>,
+    /// Estimates made (`sync = "estimate"`).
+    pub estimates: u64,
+    /// Estimates that failed (the stamps were then used as they were).
+    pub estimate_failures: u64,
+    /// The last failure's message.
+    pub last_estimate_error: Option<String>,
+    /// Whether the first estimate is still pending (frames kept, not yet assembled).
+    pub estimating: bool,
+}
+
+impl FreeRunReport {
+    /// Add the free-running metrics to `x`: per camera `mocapd_camera_measured_rate_hz`,
+    /// `mocapd_camera_rate_warnings_total`, `mocapd_camera_time_offset_seconds`,
+    /// `mocapd_camera_time_offset_spread_seconds`; `mocapd_sync_estimates_total`,
+    /// `mocapd_sync_estimate_failures_total`. `name` gives a device's name for the `device` label.
+    pub fn write_metrics(&self, x: &mut Exposition, name: &dyn Fn(DeviceIndex) -> String) {
+        let names: Vec<String> = self.cameras.iter().map(|c| name(c.device)).collect();
+        let labels: Vec<[(&str, &str); 1]> = names.iter().map(|n| [("device", n.as_str())]).collect();
+        let per = |f: &dyn Fn(&CameraReport) -> Option<f64>| -> Vec<(Labels<'_>, f64)> {
+            self.cameras.iter().zip(&labels).filter_map(|(c, l)| f(c).map(|v| (&l[..], v))).collect()
+        };
+        x.gauge(
+            "mocapd_camera_measured_rate_hz",
+            "Free-running camera frame rate measured from its stamps (clock fit slope).",
+            &per(&|c| c.measured_hz),
+        );
+        x.counter(
+            "mocapd_camera_rate_warnings_total",
+            "Times a free-running camera's measured rate left its configured band.",
+            &per(&|c| Some(c.rate_warnings as f64)),
+        );
+        x.gauge(
+            "mocapd_camera_time_offset_seconds",
+            "Estimated stamp offset of each camera from the reference camera, subtracted from its stamps.",
+            &per(&|c| c.offset.map(|o| o.offset_s)),
+        );
+        x.gauge(
+            "mocapd_camera_time_offset_spread_seconds",
+            "Spread of each camera's estimated offset (pair residual RMS or flash interval half-width).",
+            &per(&|c| c.offset.map(|o| o.spread_s)),
+        );
+        x.counter("mocapd_sync_estimates_total", "Camera offset estimates made.", &[(&[], self.estimates as f64)]);
+        x.counter(
+            "mocapd_sync_estimate_failures_total",
+            "Camera offset estimates that failed (stamps used as they were).",
+            &[(&[], self.estimate_failures as f64)],
+        );
+    }
+}
+
+/// A camera frame kept for the estimate.
+#[derive(Debug, Clone)]
+struct Kept {
+    device: DeviceIndex,
+    seq: u64,
+    host_time: HostTime,
+    frame: CentroidFrame,
+}
+
+/// Result of an estimate: offsets by device, or the error.
+type EstimateResult = Result<Vec<(DeviceIndex, CameraOffset)>, String>;
+
+/// Where the estimate is.
+enum Phase {
+    /// Assembling (stamps corrected by the offsets known).
+    Running,
+    /// Keeping frames for the first estimate.
+    Gathering,
+    /// The first estimate runs; frames are still kept.
+    Estimating(mpsc::Receiver<EstimateResult>),
+}
+
+/// Run one estimate over kept frames (stamps in seconds from `origin`).
+fn run_estimate(
+    kept: &[Kept],
+    devices: &[DeviceIndex],
+    setup: &EstimateSetup,
+    rate_hz: f64,
+    origin: HostTime,
+    gate_px: f64,
+) -> EstimateResult {
+    let mut frames: Vec<Vec<CameraFrame2D>> = vec![Vec::new(); devices.len()];
+    let mut flashes: Vec<Vec<FlashFrame>> = vec![Vec::new(); devices.len()];
+    for k in kept {
+        let Some(slot) = devices.iter().position(|d| *d == k.device) else { continue };
+        let (Some(f), Some(fl)) = (frames.get_mut(slot), flashes.get_mut(slot)) else { continue };
+        if f.last().is_some_and(|l| l.seq >= k.seq) {
+            continue;
+        }
+        let t = (k.host_time.0 - origin.0) as f64 * 1e-9;
+        let pts: Vec<Point2<f64>> = k.frame.centroids.iter().map(|c| Point2::new(c.x, c.y)).collect();
+        let largest = k.frame.centroids.iter().map(|c| f64::from(c.area)).fold(0.0, f64::max);
+        f.push(CameraFrame2D { seq: k.seq, time_s: t, points: pts });
+        fl.push(FlashFrame { seq: k.seq, time_s: t, largest_area_px: largest });
+    }
+    let c = setup.config;
+    let offsets = match c.method {
+        SyncMethod::Epipolar => {
+            let params = EpipolarSyncParams {
+                search_frames: c.search_frames,
+                robust_px: c.robust_px,
+                gate_px,
+                ..EpipolarSyncParams::default()
+            };
+            estimate_offsets_epipolar(&setup.cameras, &frames, rate_hz, &params).map(|e| e.offsets)
+        }
+        SyncMethod::Flash => {
+            let params = FlashParams {
+                min_area_px: c.flash_min_area_px,
+                exposure_s: c.exposure_us * 1e-6,
+                duration_s: c.flash_duration_s,
+                ..FlashParams::default()
+            };
+            estimate_offsets_flash(&flashes, rate_hz, &params)
+        }
+        SyncMethod::Speed => estimate_offsets_speed(&frames, rate_hz, gate_px, c.search_frames.ceil() as usize),
+    };
+    offsets.map(|o| devices.iter().copied().zip(o).collect()).map_err(|e| e.to_string())
 }
 
 /// The free-running frame-set assembler (see the [module docs](self)).
@@ -117,6 +365,14 @@ pub struct FreeRunAssembler {
     next_set: Option<u64>,
     stats: FreeRunStats,
     points: Vec<Point2<f64>>,
+    phase: Phase,
+    /// Frames kept for an estimate (the first: uncorrected; later ones: corrected).
+    kept: Vec<Kept>,
+    /// Stamp of the first kept frame.
+    kept_from: Option<HostTime>,
+    /// A later estimate running in the background.
+    again: Option<mpsc::Receiver<EstimateResult>>,
+    report: Arc<Mutex<FreeRunReport>>,
 }
 
 impl FreeRunAssembler {
@@ -129,9 +385,44 @@ impl FreeRunAssembler {
             next_set: None,
             stats: FreeRunStats::default(),
             points: Vec::new(),
+            phase: Phase::Running,
+            kept: Vec::new(),
+            kept_from: None,
+            again: None,
+            report: Arc::new(Mutex::new(FreeRunReport::default())),
         };
+        if a.settings.estimate.is_some() {
+            a.phase = Phase::Gathering;
+        }
         a.set_cameras(cameras);
+        a.publish();
         a
+    }
+
+    /// The shared report (measured rates, warnings, offsets), updated as frames come.
+    pub fn report_handle(&self) -> Arc<Mutex<FreeRunReport>> {
+        Arc::clone(&self.report)
+    }
+
+    /// A copy of the report now.
+    pub fn report(&self) -> FreeRunReport {
+        self.report.lock().unwrap_or_else(PoisonError::into_inner).clone()
+    }
+
+    fn publish(&self) {
+        let mut r = self.report.lock().unwrap_or_else(PoisonError::into_inner);
+        r.cameras = self
+            .cameras
+            .iter()
+            .map(|c| CameraReport {
+                device: c.device,
+                measured_hz: c.measured_hz,
+                out_of_band: c.out_of_band,
+                rate_warnings: c.rate_warnings,
+                offset: c.offset,
+            })
+            .collect();
+        r.estimating = !matches!(self.phase, Phase::Running);
     }
 
     /// Change the camera devices (slot order), keeping the state of the cameras that stay.
@@ -179,14 +470,199 @@ impl FreeRunAssembler {
         out: &mut Vec<FrameSet>,
     ) -> bool {
         let Some(&slot) = self.slot.get(&device) else { return false };
+        if matches!(self.phase, Phase::Running) {
+            let offset = self.cameras.get(slot).map_or(0, |c| c.offset_ns);
+            let corrected = HostTime(host_time.0 - offset);
+            self.accept(slot, device, seq, corrected, frame, out);
+            self.keep_for_reestimate(device, seq, corrected, frame);
+        } else {
+            self.kept.push(Kept { device, seq, host_time, frame: frame.clone() });
+            let from = *self.kept_from.get_or_insert(host_time);
+            let window = self.settings.estimate.as_ref().map_or(0.0, |e| e.config.window_s);
+            if matches!(self.phase, Phase::Gathering) && (host_time.0 - from.0) as f64 * 1e-9 >= window {
+                self.start_first_estimate();
+            }
+        }
+        self.poll(out);
+        true
+    }
+
+    /// Start the first estimate on its own thread (inline when no thread can be made).
+    fn start_first_estimate(&mut self) {
+        let Some(setup) = self.settings.estimate.clone() else {
+            self.phase = Phase::Running;
+            return;
+        };
+        let kept = self.kept.clone();
+        let devices: Vec<DeviceIndex> = self.cameras.iter().map(|c| c.device).collect();
+        let (rate, origin, gate) = (self.settings.rate_hz, self.settings.origin, self.settings.resample.gate_px);
+        let (tx, rx) = mpsc::channel();
+        let setup_thread = setup.clone();
+        let spawned = std::thread::Builder::new().name("sync-estimate".into()).spawn(move || {
+            // The receiver may be gone (the run ended): nothing to do then.
+            let _ = tx.send(run_estimate(&kept, &devices, &setup_thread, rate, origin, gate));
+        });
+        match spawned {
+            Ok(_) => self.phase = Phase::Estimating(rx),
+            Err(e) => {
+                tracing::warn!("no thread for the offset estimate ({e}): estimating on the pipeline thread");
+                let devices: Vec<DeviceIndex> = self.cameras.iter().map(|c| c.device).collect();
+                let r = run_estimate(&self.kept, &devices, &setup, rate, origin, gate);
+                let (tx, rx) = mpsc::channel();
+                let _ = tx.send(r);
+                self.phase = Phase::Estimating(rx);
+            }
+        }
+        self.publish();
+    }
+
+    /// Keep corrected frames for the next estimate when re-estimation is on; start it when a window
+    /// is full and `reestimate-s` has passed since the last.
+    fn keep_for_reestimate(&mut self, device: DeviceIndex, seq: u64, host_time: HostTime, frame: &CentroidFrame) {
+        let Some(setup) = self.settings.estimate.clone() else { return };
+        let c = setup.config;
+        if c.reestimate_s <= 0.0 || self.again.is_some() {
+            return;
+        }
+        let from = *self.kept_from.get_or_insert(host_time);
+        let since = (host_time.0 - from.0) as f64 * 1e-9;
+        if since < c.reestimate_s - c.window_s {
+            return;
+        }
+        self.kept.push(Kept { device, seq, host_time, frame: frame.clone() });
+        if since >= c.reestimate_s {
+            let kept = std::mem::take(&mut self.kept);
+            self.kept_from = None;
+            let devices: Vec<DeviceIndex> = self.cameras.iter().map(|c| c.device).collect();
+            let (rate, origin, gate) = (self.settings.rate_hz, self.settings.origin, self.settings.resample.gate_px);
+            let (tx, rx) = mpsc::channel();
+            let spawned = std::thread::Builder::new().name("sync-estimate".into()).spawn(move || {
+                let _ = tx.send(run_estimate(&kept, &devices, &setup, rate, origin, gate));
+            });
+            if spawned.is_ok() {
+                self.again = Some(rx);
+            }
+        }
+    }
+
+    /// Take a finished estimate: the first replays the kept frames; a later one adjusts.
+    fn poll(&mut self, out: &mut Vec<FrameSet>) {
+        if let Phase::Estimating(rx) = &self.phase {
+            match rx.try_recv() {
+                Ok(result) => self.finish_first(result, out),
+                Err(mpsc::TryRecvError::Empty) => {}
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    self.finish_first(Err("the estimate's thread ended without a result".into()), out)
+                }
+            }
+        }
+        if let Some(rx) = &self.again {
+            let result = match rx.try_recv() {
+                Ok(r) => Some(r),
+                Err(mpsc::TryRecvError::Empty) => None,
+                Err(mpsc::TryRecvError::Disconnected) => Some(Err("the estimate's thread ended".into())),
+            };
+            if let Some(r) = result {
+                self.again = None;
+                self.apply_again(r);
+            }
+        }
+    }
+
+    fn count_estimate(&mut self, result: &EstimateResult) {
+        let mut r = self.report.lock().unwrap_or_else(PoisonError::into_inner);
+        r.estimates += 1;
+        if let Err(e) = result {
+            r.estimate_failures += 1;
+            r.last_estimate_error = Some(e.clone());
+        }
+    }
+
+    fn finish_first(&mut self, result: EstimateResult, out: &mut Vec<FrameSet>) {
+        self.count_estimate(&result);
+        let rate = self.settings.rate_hz;
+        match result {
+            Ok(offsets) => {
+                for (device, o) in offsets {
+                    if let Some(c) = self.slot.get(&device).and_then(|&s| self.cameras.get_mut(s)) {
+                        c.offset_ns = (o.offset_s * 1e9).round() as i64;
+                        c.offset = Some(o);
+                    }
+                    tracing::info!(
+                        device = device.0,
+                        offset_ms = o.offset_s * 1e3,
+                        offset_frames = o.offset_s * rate,
+                        spread_ms = o.spread_s * 1e3,
+                        support = o.support,
+                        "camera time offset estimated from the images; its stamps are corrected by it"
+                    );
+                }
+            }
+            Err(e) => tracing::warn!(
+                "camera time offsets could not be estimated ({e}); running on the stamps as they are: check that the \
+                 performer moves in view of every camera during [acquisition.estimate] window-s, or use method = \
+                 \"flash\" with a flash in the window"
+            ),
+        }
+        self.phase = Phase::Running;
+        let kept = std::mem::take(&mut self.kept);
+        self.kept_from = None;
+        for k in kept {
+            let Some(&slot) = self.slot.get(&k.device) else { continue };
+            let offset = self.cameras.get(slot).map_or(0, |c| c.offset_ns);
+            let corrected = HostTime(k.host_time.0 - offset);
+            self.accept(slot, k.device, k.seq, corrected, &k.frame, out);
+        }
+        self.publish();
+    }
+
+    fn apply_again(&mut self, result: EstimateResult) {
+        self.count_estimate(&result);
+        let (rate, params) = (self.settings.rate_hz, self.settings.resample);
+        match result {
+            Ok(residuals) => {
+                for (device, o) in residuals {
+                    let Some(c) = self.slot.get(&device).and_then(|&s| self.cameras.get_mut(s)) else { continue };
+                    if (o.offset_s * rate).abs() <= 0.1 {
+                        continue;
+                    }
+                    let total = c.offset.map_or(0.0, |p| p.offset_s) + o.offset_s;
+                    c.offset_ns = (total * 1e9).round() as i64;
+                    c.offset = Some(CameraOffset { offset_s: total, offset_frames: total * rate, ..o });
+                    c.resampler = CameraResampler::new(params);
+                    c.meta.clear();
+                    tracing::info!(
+                        device = device.0,
+                        offset_ms = total * 1e3,
+                        change_ms = o.offset_s * 1e3,
+                        "camera time offset re-estimated and changed"
+                    );
+                }
+            }
+            Err(e) => tracing::warn!("camera time offsets could not be re-estimated ({e}); keeping the last ones"),
+        }
+        self.publish();
+    }
+
+    /// One frame on the corrected clock into its camera's resampler; sets that became ready go to
+    /// `out`.
+    fn accept(
+        &mut self,
+        slot: usize,
+        device: DeviceIndex,
+        seq: u64,
+        host_time: HostTime,
+        frame: &CentroidFrame,
+        out: &mut Vec<FrameSet>,
+    ) {
         let t = self.to_s(host_time.0);
         self.points.clear();
         self.points.extend(frame.centroids.iter().map(|c| Point2::new(c.x, c.y)));
         let (rate, band) = (self.settings.rate_hz, self.settings.rate_band_pct);
-        let Some(cam) = self.cameras.get_mut(slot) else { return false };
+        let Some(cam) = self.cameras.get_mut(slot) else { return };
         if !cam.resampler.push(seq, t, &self.points) {
             self.stats.frames_refused += 1;
-            return true;
+            return;
         }
         cam.meta.push_back(FrameMeta {
             seq,
@@ -206,6 +682,7 @@ impl FreeRunAssembler {
                 let off = ((measured / rate) - 1.0).abs() * 100.0 > band;
                 if off && !cam.out_of_band {
                     self.stats.rate_warnings += 1;
+                    cam.rate_warnings += 1;
                     tracing::warn!(
                         device = device.0,
                         measured_hz = measured,
@@ -220,22 +697,37 @@ impl FreeRunAssembler {
                 cam.out_of_band = off;
             }
         }
+        if seq % 32 == 0 {
+            self.publish();
+        }
         if self.next_set.is_none() {
             // The first set at or after the first frame.
             let n = (t * rate).ceil().max(0.0);
             self.next_set = Some(n as u64);
         }
         self.emit(None, out);
-        true
     }
 
     /// Let time pass: sets whose wait has expired go to `out`.
     pub fn on_time(&mut self, now: HostTime, out: &mut Vec<FrameSet>) {
-        self.emit(Some(now), out);
+        self.poll(out);
+        if matches!(self.phase, Phase::Running) {
+            self.emit(Some(now), out);
+        }
     }
 
-    /// Emit every set up to the newest frame (end of a run).
+    /// Emit every set up to the newest frame (end of a run). A first estimate still pending is made
+    /// (or waited for) on what was kept.
     pub fn flush(&mut self, out: &mut Vec<FrameSet>) {
+        if matches!(self.phase, Phase::Gathering) && !self.kept.is_empty() {
+            self.start_first_estimate();
+        }
+        if let Phase::Estimating(rx) = &self.phase {
+            let r = rx.recv().unwrap_or_else(|_| Err("the estimate's thread ended without a result".into()));
+            self.finish_first(r, out);
+        }
+        self.phase = Phase::Running;
+        self.publish();
         let newest = self.cameras.iter().filter_map(|c| c.resampler.latest_time_s()).fold(f64::NEG_INFINITY, f64::max);
         if newest.is_finite() {
             let until = self
@@ -327,6 +819,7 @@ mod tests {
             wait_ns: 5 * MS,
             rate_band_pct: 1.0,
             resample: ResampleParams::default(),
+            estimate: None,
         }
     }
 
@@ -394,5 +887,71 @@ mod tests {
         assert!(out.iter().rev().take(30).all(|s| s.missing == 1 && s.views[0].is_none()));
         let ticks: Vec<u64> = out.iter().map(|s| s.tick).collect();
         assert!(ticks.windows(2).all(|w| w[1] == w[0] + 1), "in order, none twice");
+    }
+
+    /// `sync = "estimate"` on the simulated walk (8 cameras, stamps late by up to a frame, camera 0
+    /// true): nothing is assembled while frames are kept; a run that ends before its 1.5 s window is
+    /// full estimates on what it kept (flush), and the kept frames become sets; the offsets in the report are within 0.2 ms of the latencies
+    /// (the end-to-end test's tolerance, argued in tests/tests/free_running.rs), and the metrics
+    /// carry them per device.
+    #[test]
+    fn estimate_mode_keeps_estimates_and_replays() {
+        let mut cfg = mocap_sim::StageConfig {
+            free_running: true,
+            camera_stamp_latency_max_s: 1.0 / 120.0,
+            ..Default::default()
+        };
+        cfg.camera_clocks.push(mocap_sim::CameraClockConfig {
+            camera: 0,
+            offset_s: None,
+            drift_ppm: None,
+            stamp_latency_s: Some(0.0),
+        });
+        let stage = mocap_sim::Stage::new(cfg.clone()).unwrap();
+        let devices: Vec<DeviceIndex> = (0..8).map(DeviceIndex).collect();
+        let mut st = settings();
+        st.rate_hz = 120.0;
+        st.origin = HostTime(0);
+        st.estimate = Some(EstimateSetup {
+            config: EstimateConfig { window_s: 1.5, ..EstimateConfig::default() },
+            cameras: stage.cameras().to_vec(),
+        });
+        let mut a = FreeRunAssembler::new(&devices, st);
+        let mut frames = Vec::new();
+        for c in 0..8usize {
+            let clk = stage.camera_clock(c).unwrap();
+            let k0 = clk.frame_at_or_before(1.0).unwrap() + 1;
+            for k in k0..k0 + 200 {
+                let f = stage.render_free(c, k);
+                let stamp =
+                    clk.frame_time_s(k) + clk.stamp_latency_s + mocap_sim::camera::timestamp_jitter_s(&cfg, c, k);
+                let frame = CentroidFrame { tick: None, width: cfg.width, height: cfg.height, centroids: f.centroids };
+                frames.push((HostTime((stamp * 1e9).round() as i64), c, k, frame));
+            }
+        }
+        frames.sort_by_key(|f| f.0);
+        let mut out = Vec::new();
+        for (t, c, k, frame) in frames.iter().take(8 * 150) {
+            a.on_frame(devices[*c], *k, *t, frame, &mut out);
+        }
+        assert!(out.is_empty(), "nothing assembled before the estimate");
+        assert!(a.report().estimating);
+        a.flush(&mut out);
+        let r = a.report();
+        assert_eq!((r.estimates, r.estimate_failures), (1, 0), "{r:?}");
+        // 150 frames per camera (1.25 s) fill no 1.5 s window: the end of the run estimates on them.
+        assert!(out.len() >= 140, "the kept frames became {} sets", out.len());
+        for (c, cam) in r.cameras.iter().enumerate() {
+            let truth = stage.camera_clock(c).unwrap().stamp_latency_s;
+            let got = cam.offset.unwrap().offset_s;
+            assert!((got - truth).abs() <= 2e-4, "cam{c}: {got} vs {truth}");
+        }
+        let mut x = Exposition::new();
+        r.write_metrics(&mut x, &|d| format!("cam{}", d.0));
+        let text = x.finish();
+        assert!(text.contains("mocapd_camera_time_offset_seconds{device=\"cam3\"}"), "{text}");
+        assert!(text.contains("mocapd_camera_rate_warnings_total{device=\"cam0\"} 0"), "{text}");
+        assert!(text.contains("mocapd_camera_measured_rate_hz{device=\"cam7\"}"), "{text}");
+        assert!(text.contains("mocapd_sync_estimates_total 1"), "{text}");
     }
 }

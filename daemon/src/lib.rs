@@ -7,6 +7,7 @@
 //! the simulator's truth). [`export`] turns a take into C3D and CSV. [`stream`] serves live frames over NatNet, the Qualisys RT
 //! protocol, VRPN and OSC/VMC.
 
+pub mod active_markers;
 pub mod bus;
 pub mod calibrate;
 pub mod camera_detect;

@@ -185,7 +185,12 @@ impl LiveSkeleton {
         }
         let points: Vec<(u32, Point3<f64>)> =
             frame.points.iter().map(|p| (p.track, Point3::from(p.position_m))).collect();
-        let labels = self.labeller.update(frame.tick, &points);
+        let mut labels = self.labeller.update(frame.tick, &points);
+        // Active markers' decoded labels take precedence for the markers they name.
+        if !frame.labels.is_empty() {
+            let names: Vec<&str> = self.set.markers.iter().map(|m| m.name.as_str()).collect();
+            crate::active_markers::override_labels(&mut labels, frame, &names);
+        }
         if !self.labeller.is_initialised() {
             return (labels, None);
         }

@@ -194,6 +194,10 @@ pub struct LivePipeline {
     tracker: Tracker,
     rigid: Option<RigidBodySolver>,
     points2d: Vec<Vec<Point2<f64>>>,
+    /// The tracks' predictions for this frame ([`Reconstructor::reconstruct_seeded`]).
+    seeds: Vec<Point3<f64>>,
+    /// Labels from active markers' codes (`[active-markers]`), when on.
+    active: Option<crate::active_markers::ActiveLabeller>,
 }
 
 impl LivePipeline {
@@ -210,12 +214,24 @@ impl LivePipeline {
             tracker: Tracker::new(tracking, frame_rate_hz),
             rigid: None,
             points2d: vec![Vec::new(); n],
+            seeds: Vec::new(),
+            active: None,
         }
     }
 
     /// Solve these marker rigid bodies after tracking, from the next frame on (`None`: none).
     pub fn set_rigid_bodies(&mut self, solver: Option<RigidBodySolver>) {
         self.rigid = solver.filter(|s| !s.bodies().is_empty());
+    }
+
+    /// Label tracks from active markers' codes, from the next frame on (`None`: no active markers).
+    pub fn set_active_markers(&mut self, labeller: Option<crate::active_markers::ActiveLabeller>) {
+        self.active = labeller;
+    }
+
+    /// The active-marker decoder's counts, when on.
+    pub fn active_stats(&self) -> Option<mocap_engine::track::active::DecoderStats> {
+        self.active.as_ref().map(crate::active_markers::ActiveLabeller::stats)
     }
 
     /// The rigid-body solver's counts, when bodies are solved.
@@ -237,9 +253,18 @@ impl LivePipeline {
                 pts.extend(view.frame.centroids.iter().map(|c| Point2::new(c.x, c.y)));
             }
         }
-        let (points, _stats) = self.recon.reconstruct(&self.points2d);
+        self.seeds.clear();
+        if self.recon.params().seed_from_tracks {
+            self.tracker.live_predictions(set.tick, &mut self.seeds);
+        }
+        let (points, _stats) = self.recon.reconstruct_seeded(&self.points2d, &self.seeds);
         let positions: Vec<_> = points.iter().map(|p| p.position).collect();
-        let ids = self.tracker.update(set.tick, &positions);
+        let update = self.tracker.update_with(set.tick, &positions);
+        let ids = update.ids;
+        let labels = match self.active.as_mut() {
+            None => Vec::new(),
+            Some(a) => a.update(set.tick, &ids, self.tracker.tracks().map(|t| t.id), &update.ambiguous),
+        };
         let rigid_bodies = match self.rigid.as_mut() {
             None => Vec::new(),
             Some(solver) => {
@@ -302,6 +327,7 @@ impl LivePipeline {
             cameras_missing: set.missing,
             out_of_sync: set.out_of_sync,
             rigid_bodies,
+            labels,
         }
     }
 }

@@ -111,13 +111,18 @@ pub fn processing(
         sync_tolerance_ns: (cfg.acquisition.sync_tolerance_ms * 1e6) as i64,
     };
     let mut core = AcquisitionCore::new(cameras, settings);
-    if cfg.stage.sync == crate::config::SyncMode::Timestamps {
+    if matches!(cfg.stage.sync, crate::config::SyncMode::Timestamps | crate::config::SyncMode::Estimate) {
+        let estimate = (cfg.stage.sync == crate::config::SyncMode::Estimate).then(|| crate::freerun::EstimateSetup {
+            config: cfg.acquisition.estimate,
+            cameras: calibration.cameras.clone(),
+        });
         core = core.with_free_running(crate::freerun::FreeRunSettings {
             rate_hz,
             origin: start,
             wait_ns: (cfg.acquisition.assembly_window_ms * 1e6) as i64,
             rate_band_pct: cfg.acquisition.rate_band_pct,
             resample: cfg.acquisition.resample,
+            estimate,
         });
     }
     let mut pipeline = LivePipeline::new(calibration, cfg.reconstruction, cfg.tracking, rate_hz);
@@ -128,6 +133,7 @@ pub fn processing(
         warnings = solver.warnings().iter().map(|w| w.to_string()).collect();
         pipeline.set_rigid_bodies(Some(solver));
     }
+    pipeline.set_active_markers(crate::active_markers::ActiveLabeller::from_config(cfg)?);
     Ok((core, pipeline, warnings))
 }
 

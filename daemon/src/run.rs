@@ -175,6 +175,8 @@ pub struct RunSummary {
     /// Camera samples read after the end of a `--duration` run (not part of it; counted so every
     /// sample is accounted for).
     pub camera_samples_after_end: u64,
+    /// Free-running cameras: measured rates, rate warnings and estimated offsets (null with genlock).
+    pub free_run: Option<crate::freerun::FreeRunReport>,
 }
 
 /// A device clock's fit at the end of the run.
@@ -235,6 +237,9 @@ struct Shared {
     bus: Arc<SampleBus>,
     /// Capture (median exposure stamp) to frame reconstructed.
     pipeline_latency: Mutex<LatencyHistogram>,
+    /// Time the live processing of one frame set takes (correspondence, triangulation, tracking,
+    /// rigid bodies, and labelling + skeleton when configured).
+    processing_latency: Mutex<LatencyHistogram>,
     servers: Vec<(&'static str, Arc<ServerStats>)>,
     take_bytes_total: AtomicU64,
     takes_started: AtomicU64,
@@ -242,6 +247,8 @@ struct Shared {
     stopping: AtomicBool,
     /// Takes that did not close cleanly: (folder, why).
     take_errors: Mutex<Vec<(PathBuf, String)>>,
+    /// Free-running cameras' figures (set once the pipeline is built).
+    freerun: Mutex<Option<Arc<Mutex<crate::freerun::FreeRunReport>>>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -479,12 +486,14 @@ pub fn run(
         commands: Mutex::new(cmd_tx),
         bus: bus.clone(),
         pipeline_latency: Mutex::new(LatencyHistogram::default()),
+        processing_latency: Mutex::new(LatencyHistogram::default()),
         servers: servers.iter().map(|s| (s.name, s.stats.clone())).collect(),
         take_bytes_total: AtomicU64::new(0),
         takes_started: AtomicU64::new(0),
         takes_failed: AtomicU64::new(0),
         stopping: AtomicBool::new(false),
         take_errors: Mutex::new(Vec::new()),
+        freerun: Mutex::new(None),
     });
     let control_stop = Arc::new(AtomicBool::new(false));
     let _stop_control = StopOnDrop(control_stop.clone());
@@ -533,7 +542,7 @@ pub fn run(
     }
 
     // 8. The pipeline, on this thread (built as `mocap reconstruct` builds it).
-    if cfg.stage.sync != crate::config::SyncMode::Timestamps && cfg.sim.free_running {
+    if cfg.stage.sync == crate::config::SyncMode::Genlock && cfg.sim.free_running {
         tracing::warn!(
             "[sim] free-running = true without [stage] sync = \"timestamps\": frames without a tick are dropped"
         );
@@ -541,6 +550,7 @@ pub fn run(
     let (mut core, mut pipeline, warnings) =
         crate::reconstruct::processing(&cfg, &calibration, &slots.devices, rate, start, marker_defs)
             .map_err(RunError::RigidBody)?;
+    *lock(&shared.freerun) = core.free_running().map(|f| f.report_handle());
     for w in warnings {
         tracing::warn!("{w}");
     }
@@ -773,10 +783,12 @@ pub fn run(
                 latest_pose.insert(p.device, p.clone());
             }
             if let Event::FrameSet(set) = ev {
+                let started = monotonic_now();
                 let frame = pipeline.process(&set);
                 let done = monotonic_now();
                 lock(&shared.pipeline_latency).record_ns(done.0 - frame.host_time.0);
                 let skeleton = live_skeleton.as_mut().and_then(|s| s.process(&frame).1).map(Arc::new);
+                lock(&shared.processing_latency).record_ns(monotonic_now().0 - started.0);
                 if !servers.is_empty() {
                     hub.publish(Arc::new(live_frame(&frame, rate, &rigid_ids, &marker_ids, &latest_pose, skeleton)));
                 }
@@ -883,6 +895,7 @@ pub fn run(
         accuracy: acc,
         streams,
         camera_samples_after_end: after_end,
+        free_run: core.free_running().map(|f| f.report()),
     })
 }
 
@@ -1276,6 +1289,11 @@ fn render_metrics(shared: &Shared) -> String {
         .map(|(l, h)| (&l[..], queues.get(usize::from(h.index.0)).map(|q| q.depth as f64).unwrap_or(0.0)))
         .collect();
     x.gauge("mocapd_device_queue_depth", "Samples waiting in each device's queue.", &depth);
+    if let Some(report) = lock(&shared.freerun).as_ref().map(|h| lock(h).clone()) {
+        let names: HashMap<DeviceIndex, String> =
+            lock(&shared.devices).iter().zip(&devices).map(|(h, d)| (h.index, d.name.clone())).collect();
+        report.write_metrics(&mut x, &|d| names.get(&d).cloned().unwrap_or_else(|| format!("device{}", d.0)));
+    }
     for (h, l) in lock(&shared.devices).iter().zip(&lab) {
         histogram_into(
             &mut x,
@@ -1291,6 +1309,13 @@ fn render_metrics(shared: &Shared) -> String {
         "Capture (median exposure stamp) to frame reconstructed.",
         &[],
         &lock(&shared.pipeline_latency),
+    );
+    histogram_into(
+        &mut x,
+        "mocapd_processing_seconds",
+        "Live processing of one frame set: correspondence, triangulation, tracking, rigid bodies, labelling and skeleton.",
+        &[],
+        &lock(&shared.processing_latency),
     );
     for (name, stats) in &shared.servers {
         let l = [("server", *name)];

@@ -37,7 +37,7 @@ pub struct SolveArgs {
     /// starts with) or a labelled C3D file (labels as the marker set's; `Subject:LASI` counts as LASI).
     pub input: PathBuf,
     /// The marker set: a marker-set TOML file, or a built-in set's name (mocapd-sim-41,
-    /// plug-in-gait-39, seed-14).
+    /// plug-in-gait-39, seed-14, plug-in-gait-lower-16).
     #[arg(long, value_name = "FILE|NAME")]
     pub markerset: String,
     /// Where to write the solved skeleton motion (BVH, Y up, centimetres).
@@ -50,7 +50,10 @@ pub struct SolveArgs {
     #[arg(long, value_name = "OUT.amc")]
     pub amc: Option<PathBuf>,
     /// Static trial (take folder or labelled C3D) to calibrate the subject from; without it, the
-    /// T-pose at the start of the input.
+    /// still frames at the start of the input (a T-pose held still). A walk recorded without a static
+    /// trial and without still frames (many gait-lab files start mid-stride) can name itself: every
+    /// frame is then averaged in the body frame, so the bones are those of the walk's mean pose
+    /// (slightly short where a joint swings far about it).
     #[arg(long = "static", value_name = "TAKE|FILE.c3d")]
     pub static_trial: Option<PathBuf>,
     /// Range-of-motion trial (take folder or labelled C3D) for the functional joint centres.
@@ -126,6 +129,17 @@ pub struct JointQuality {
     pub bones: usize,
 }
 
+/// One foot contact of the solve: `joint` still on the floor over frames `start..end`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ContactInterval {
+    /// The foot joint's name.
+    pub joint: String,
+    /// First frame.
+    pub start: usize,
+    /// One past the last frame.
+    pub end: usize,
+}
+
 /// The report of `mocap solve` (`--json`, `--report`).
 #[derive(Debug, Clone, Serialize)]
 pub struct SolveReport {
@@ -157,6 +171,8 @@ pub struct SolveReport {
     pub marker_rms_mm: Stats,
     /// Foot contacts found.
     pub contacts: usize,
+    /// The foot contacts found, by joint, in frames of the input.
+    pub contact_intervals: Vec<ContactInterval>,
     /// The solved skeleton.
     pub solved: JointQuality,
     /// Joints placed straight on their markers.
@@ -421,6 +437,8 @@ pub fn naive_joints(set: &MarkerSet, frames: &[Vec<Option<Point3<f64>>>]) -> Vec
 
 /// Everything `mocap solve` computes, before writing.
 pub struct Solution {
+    /// The marker set solved with (the given one, less markers the input never shows, see [`solve`]).
+    pub set: MarkerSet,
     /// The calibrated subject.
     pub subject: Subject,
     /// The solve.
@@ -468,8 +486,33 @@ pub fn solve(args: &SolveArgs, set: &MarkerSet) -> Result<Solution, String> {
     if progress_read.elapsed().as_secs_f64() > 1.0 {
         eprintln!("mocap: read and labelled in {:.1} s", progress_read.elapsed().as_secs_f64());
     }
-    let (subject, calibration) = calibrate_subject(set, &measurements, &static_frames, &rom_frames)
+    // Markers no static frame shows (a lower-body walk without heel markers) leave the set when no
+    // joint's method reads them, so the subject can still be calibrated from the rest.
+    let unseen: Vec<usize> = (0..set.markers.len())
+        .filter(|&m| static_frames.iter().all(|f| f.get(m).is_none_or(Option::is_none)))
+        .collect();
+    let reduced = if unseen.is_empty() { None } else { set.without_markers(&unseen) };
+    let dropped_note = reduced.as_ref().map(|_| {
+        let names: Vec<&str> = unseen.iter().filter_map(|&m| set.markers.get(m)).map(|m| m.name.as_str()).collect();
+        format!("markers no static frame shows, left out of the set: {}", names.join(", "))
+    });
+    let (set, trial, static_frames, rom_frames) = match reduced {
+        Some(reduced) => {
+            let keep = |frames: Vec<Vec<Option<Point3<f64>>>>| -> Vec<Vec<Option<Point3<f64>>>> {
+                frames
+                    .into_iter()
+                    .map(|f| f.into_iter().enumerate().filter(|(m, _)| !unseen.contains(m)).map(|(_, p)| p).collect())
+                    .collect()
+            };
+            let trial = Trial { frames: keep(trial.frames), ..trial };
+            (reduced, trial, keep(static_frames), keep(rom_frames))
+        }
+        None => (set.clone(), trial, static_frames, rom_frames),
+    };
+    let set = &set;
+    let (subject, mut calibration) = calibrate_subject(set, &measurements, &static_frames, &rom_frames)
         .map_err(|e| format!("subject calibration: {e}"))?;
+    calibration.notes.extend(dropped_note);
     let options = SequenceOptions { lock_feet: !args.no_foot_lock, ..SequenceOptions::for_subject(&subject) };
     let mut progress = crate::edit::progress_line("solving");
     let result = solve_sequence(&subject, &trial.frames, trial.rate_hz, &options, &mut progress)
@@ -517,12 +560,21 @@ pub fn solve(args: &SolveArgs, set: &MarkerSet) -> Result<Solution, String> {
         calibration_notes: calibration.notes.clone(),
         marker_rms_mm: stats(&result.rms_m.iter().map(|r| r * 1e3).collect::<Vec<_>>()),
         contacts: result.contacts.len(),
+        contact_intervals: result
+            .contacts
+            .iter()
+            .map(|c| ContactInterval {
+                joint: subject.skeleton.joints.get(c.joint).map_or_else(String::new, |j| j.name.clone()),
+                start: c.start,
+                end: c.end,
+            })
+            .collect(),
         solved,
         naive: (naive_q.bones > 0).then_some(naive_q),
         outputs: Vec::new(),
         seconds: 0.0,
     };
-    Ok(Solution { subject, result, trial, report })
+    Ok(Solution { set: set.clone(), subject, result, trial, report })
 }
 
 /// The labelled markers as C3D (Intel, float, mm).
@@ -651,7 +703,7 @@ fn run_inner(args: SolveArgs) -> Result<(), String> {
     let start = Instant::now();
     let set = load_markerset(&args.markerset)?;
     let solution = solve(&args, &set)?;
-    let outputs = write_outputs(&args, &set, &solution)?;
+    let outputs = write_outputs(&args, &solution.set, &solution)?;
     let mut report = solution.report;
     report.outputs = outputs;
     report.seconds = start.elapsed().as_secs_f64();

@@ -65,6 +65,21 @@ pub struct Frame3D {
     /// such frames read back with none.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rigid_bodies: Vec<RigidBodyRecord>,
+    /// Labels of tracks decoded from active markers' codes (`[active-markers]`), in point order; absent
+    /// (read back empty) without active markers.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub labels: Vec<TrackLabel>,
+}
+
+/// A track labelled from its active marker's code.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrackLabel {
+    /// The track (a [`TrackedPoint::track`] of the frame).
+    pub track: u32,
+    /// The decoded code id.
+    pub id: u32,
+    /// The marker's name (`[active-markers] names`).
+    pub name: String,
 }
 
 /// One marker rigid body in one frame.
@@ -687,6 +702,7 @@ mod tests {
                 } else {
                     Vec::new()
                 },
+                labels: if k % 3 == 0 { vec![TrackLabel { track: 1, id: 4, name: "LWRA".into() }] } else { Vec::new() },
             };
             w.write_frame(&f).unwrap();
             if k % 50 == 49 {

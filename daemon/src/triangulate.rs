@@ -201,6 +201,8 @@ pub fn triangulate_file(
         min_cameras: options.min_cameras.unwrap_or(2).max(2),
         // In front of the cameras by a hair of the stage's scale.
         min_depth_m: max_ray_distance,
+        // Frames of a file are independent: no tracks to seed from.
+        seed_from_tracks: false,
     };
     let mut recon = Reconstructor::new(cal.cameras.clone(), params);
     let mut csv: Vec<u8> = Vec::with_capacity(frames.len() * 64);

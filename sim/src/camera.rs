@@ -109,6 +109,8 @@ pub enum MarkerStatus {
     Behind,
     /// The whole frame was dropped.
     Dropped,
+    /// An active marker whose LED is off in this frame ([`crate::active`]): no blob in any camera.
+    Dark,
 }
 
 /// The world as the cameras see it at one instant.
@@ -189,6 +191,9 @@ pub struct CameraClock {
     pub drift_ppm: f64,
     /// Frame period in stage seconds.
     pub period_s: f64,
+    /// How late the camera's host stamps are, s (`camera-stamp-latency-max-s`): the stamp of frame
+    /// `k` is `frame_time_s(k) + stamp_latency_s` plus the jitter. 0 unless configured.
+    pub stamp_latency_s: f64,
 }
 
 impl CameraClock {
@@ -219,7 +224,8 @@ impl CameraClock {
     }
 }
 
-/// The clocks of every camera of a free-running ring: offset uniform in `[0, camera-clock-offset-max-s)`
+/// The clocks of every camera of a free-running ring (stamp latency uniform in `[0,
+/// camera-stamp-latency-max-s)`, drawn after the offset and drift): offset uniform in `[0, camera-clock-offset-max-s)`
 /// and drift uniform in `[-camera-drift-ppm, camera-drift-ppm]`, drawn from the seed (one generator per
 /// camera, so adding cameras leaves the others' clocks alone), then replaced by `camera-clocks` entries.
 pub fn camera_clocks(config: &StageConfig) -> Vec<CameraClock> {
@@ -228,13 +234,22 @@ pub fn camera_clocks(config: &StageConfig) -> Vec<CameraClock> {
             let mut rng = Pcg64Mcg::seed_from_u64(frame_seed(config.seed ^ CLOCK_STREAM, i, 0));
             let u_offset: f64 = rng.gen();
             let u_drift: f64 = rng.gen_range(-1.0..=1.0);
+            // Drawn third, so the offset and drift of a seed stay what they were before latencies.
+            let u_latency: f64 = rng.gen();
             let mut offset_s = u_offset * config.camera_clock_offset_max_s;
             let mut drift_ppm = u_drift * config.camera_drift_ppm;
+            let mut stamp_latency_s = u_latency * config.camera_stamp_latency_max_s;
             for c in config.camera_clocks.iter().filter(|c| c.camera as usize == i) {
                 offset_s = c.offset_s.unwrap_or(offset_s);
                 drift_ppm = c.drift_ppm.unwrap_or(drift_ppm);
+                stamp_latency_s = c.stamp_latency_s.unwrap_or(stamp_latency_s);
             }
-            CameraClock { offset_s, drift_ppm, period_s: 1.0 / (config.rate_hz * (1.0 + drift_ppm * 1e-6)) }
+            CameraClock {
+                offset_s,
+                drift_ppm,
+                period_s: 1.0 / (config.rate_hz * (1.0 + drift_ppm * 1e-6)),
+                stamp_latency_s,
+            }
         })
         .collect()
 }
@@ -246,6 +261,41 @@ pub fn timestamp_jitter_s(config: &StageConfig, camera: usize, frame: u64) -> f6
     let mut rng = Pcg64Mcg::seed_from_u64(frame_seed(config.seed ^ JITTER_STREAM, camera, frame));
     let n: f64 = rng.sample(StandardNormal);
     n * config.camera_jitter_us * 1e-6
+}
+
+/// Exposure over which a flash is integrated, s: the simulated cameras' default exposure (1000 us; a
+/// changed exposure setting does not change it).
+pub const FLASH_EXPOSURE_S: f64 = 1e-3;
+/// Area of a flash's blob in a wholly lit exposure, pixels (a disc about 80 px in radius).
+pub const FLASH_AREA_PX: f64 = 20_000.0;
+/// Where the flash fires, world, m: above the middle of the volume (a flash on a stand).
+pub const FLASH_POSITION: [f64; 3] = [0.0, 0.0, 2.4];
+
+/// The blob a flash (`flash-at-s`, lit for `flash-duration-s`) leaves in a camera frame exposed over
+/// `[t_mid - e/2, t_mid + e/2]` (`e` = [`FLASH_EXPOSURE_S`]); `None` when no flash lit it.
+///
+/// Model: a photographic flash or LED slate in view saturates a disc of sensor around its image;
+/// the blob's area is taken proportional to the light the exposure collected, i.e. to the fraction
+/// `f` of the exposure the flash was lit: area = `f` [`FLASH_AREA_PX`] (at least 1 px), at the
+/// projection of [`FLASH_POSITION`] (the image centre when that is off the sensor). A blob camera
+/// reports this one very large blob (its threshold keeps the glow around it together); the
+/// estimator in `mocap_engine::reconstruct::sync` times the flash's onset from the fractions.
+pub fn flash_blob(config: &StageConfig, camera: &CameraModel, t_mid: f64) -> Option<Centroid> {
+    let e = FLASH_EXPOSURE_S;
+    let lit: f64 = config
+        .flash_at_s
+        .iter()
+        .map(|&on| ((t_mid + 0.5 * e).min(on + config.flash_duration_s) - (t_mid - 0.5 * e).max(on)).max(0.0))
+        .sum();
+    if lit <= 0.0 {
+        return None;
+    }
+    let p = Point3::new(FLASH_POSITION[0], FLASH_POSITION[1], FLASH_POSITION[2]);
+    let px = camera.project(&p).filter(|q| camera.in_image(q)).unwrap_or_else(|| {
+        nalgebra::Point2::new((camera.width as f64 - 1.0) / 2.0, (camera.height as f64 - 1.0) / 2.0)
+    });
+    let area = (FLASH_AREA_PX * (lit / e).min(1.0)).max(1.0);
+    Some(Centroid { x: px.x, y: px.y, area: area as f32 })
 }
 
 /// A visible marker's image before noise: exact pixel position (the projection of the marker's centre,
@@ -287,6 +337,13 @@ pub fn frame_dropped(config: &StageConfig, camera_index: usize, tick: u64) -> bo
 /// Project, cull and occlude the markers of `scene` for `camera`, and merge touching image discs (steps
 /// 2 and 3 of the [module docs](self)).
 pub fn visibility(camera: &CameraModel, scene: &Scene) -> Visibility {
+    visibility_lit(camera, scene, None)
+}
+
+/// As [`visibility`], with the markers whose `lit` entry is `false` (active markers whose LED is off,
+/// [`crate::active`]) skipped before anything else ([`MarkerStatus::Dark`]: no candidate, no merge).
+/// `None`, or a marker beyond `lit`, is lit.
+pub fn visibility_lit(camera: &CameraModel, scene: &Scene, lit: Option<&[bool]>) -> Visibility {
     let n = scene.markers.len();
     let centre = camera.center();
     let mr = scene.marker_radius_m;
@@ -297,6 +354,10 @@ pub fn visibility(camera: &CameraModel, scene: &Scene) -> Visibility {
     let mut status = vec![MarkerStatus::Behind; n];
     let mut cands: Vec<Candidate> = Vec::with_capacity(n);
     for (i, m) in scene.markers.iter().enumerate() {
+        if lit.and_then(|l| l.get(i)) == Some(&false) {
+            status[i] = MarkerStatus::Dark;
+            continue;
+        }
         let pc = camera.camera_from_world.0 * m;
         if pc.z <= 0.05 {
             continue;
@@ -377,6 +438,20 @@ pub fn render(
     tick: u64,
     scene: &Scene,
 ) -> (SimCameraFrame, Vec<MarkerStatus>) {
+    render_lit(config, camera_index, camera, tick, scene, None)
+}
+
+/// As [`render`], with the markers whose `lit` entry is `false` dark ([`visibility_lit`]). The random
+/// draws are the same as [`render`]'s (every marker's noise is drawn whether it shows or not), so a
+/// lit marker's blob is where [`render`] puts it unless its merging changed.
+pub fn render_lit(
+    config: &StageConfig,
+    camera_index: usize,
+    camera: &CameraModel,
+    tick: u64,
+    scene: &Scene,
+    lit: Option<&[bool]>,
+) -> (SimCameraFrame, Vec<MarkerStatus>) {
     let n = scene.markers.len();
     let mut rng = Pcg64Mcg::seed_from_u64(frame_seed(config.seed, camera_index, tick));
     let drop_draw: f64 = rng.gen();
@@ -388,7 +463,7 @@ pub fn render(
         (0..n).map(|_| (rng.sample::<f64, _>(StandardNormal), rng.sample::<f64, _>(StandardNormal))).collect();
 
     let (w, h) = (camera.width as f64, camera.height as f64);
-    let Visibility { candidates: cands, group, status } = visibility(camera, scene);
+    let Visibility { candidates: cands, group, status } = visibility_lit(camera, scene, lit);
 
     // Accumulate the blobs per root.
     let mut acc: Vec<Option<BlobSum>> = vec![None; cands.len()];
@@ -716,5 +791,53 @@ mod tests {
         if !cfg!(debug_assertions) {
             assert!(per_tick < 0.5e-3, "{per_tick}");
         }
+    }
+
+    /// A flash from 1.0 s for 50 ms: frames of a free-running camera whose 1 ms exposure it lights
+    /// wholly carry one blob of FLASH_AREA_PX, the frames it lights in part a blob of the lit fraction
+    /// (closed form), the others none; stamp latencies are drawn in [0, max) and overridable.
+    #[test]
+    fn flash_blobs_and_stamp_latency() {
+        let stage = stage_with(|c| {
+            c.free_running = true;
+            c.flash_at_s = vec![1.0];
+            c.false_blobs_per_frame = 0.0;
+            c.camera_stamp_latency_max_s = 0.008;
+            c.camera_clocks.push(crate::config::CameraClockConfig {
+                camera: 1,
+                offset_s: None,
+                drift_ppm: None,
+                stamp_latency_s: Some(0.0),
+            });
+        });
+        let cfg = stage.config().clone();
+        let clocks = camera_clocks(&cfg);
+        assert!(clocks.iter().all(|c| (0.0..0.008).contains(&c.stamp_latency_s)));
+        assert!(clocks[0].stamp_latency_s > 0.0 && clocks[1].stamp_latency_s == 0.0);
+        let without = camera_clocks(&StageConfig { camera_stamp_latency_max_s: 0.0, ..cfg.clone() });
+        assert_eq!(without[0].offset_s, clocks[0].offset_s, "latency draws leave the offsets alone");
+        let clk = clocks[0];
+        let (mut full, mut partial) = (0, 0);
+        for k in clk.frame_at_or_before(0.98).unwrap()..clk.frame_at_or_before(1.07).unwrap() {
+            let t = clk.frame_time_s(k);
+            let f = stage.render_free(0, k);
+            let big: Vec<f32> = f.centroids.iter().map(|c| c.area).filter(|a| *a > 500.0).collect();
+            let e = FLASH_EXPOSURE_S;
+            let lit = ((t + e / 2.0).min(1.05) - (t - e / 2.0).max(1.0)).max(0.0) / e;
+            if lit <= 0.0 {
+                assert!(big.is_empty(), "frame {k} at {t}: {big:?}");
+                continue;
+            }
+            let flash = f.centroids.last().unwrap().area as f64;
+            assert!((flash - (FLASH_AREA_PX * lit).max(1.0)).abs() < 0.01, "frame {k}: {flash} vs {lit}");
+            assert_eq!(*f.truth.last().unwrap(), None);
+            if lit >= 1.0 - 1e-9 {
+                full += 1;
+            } else {
+                partial += 1;
+            }
+        }
+        assert!(full >= 5, "{full} wholly lit frames in 50 ms");
+        assert!(partial <= 2);
     }
 }

@@ -69,6 +69,10 @@ pub struct StageConfig {
     /// that start in a T-pose can be labelled automatically. The crossing-hands, two-performers and
     /// marker-knocked-off scenarios start the same way.
     pub t_pose_s: f64,
+    /// How the performer walks: `circle` (joint angles scripted along the circle, the feet sliding a
+    /// little) or `planted` (each stance foot flat and still on the floor, the legs solved from the
+    /// pelvis to the footprints; [`crate::performer::Gait`]).
+    pub gait: crate::performer::Gait,
     /// What the cameras see: the walking performer, a calibration wand, or an L-frame
     /// (see [`crate::props`]).
     pub scenario: Scenario,
@@ -77,6 +81,9 @@ pub struct StageConfig {
     /// Marker rigid bodies carried through the volume on top of the scenario's markers (allowed
     /// 0..=3; see [`crate::rigid_props`]): a head band, a hand tool, a camera rig, in that order.
     pub rigid_props: u32,
+    /// Active markers (`[sim.active-markers]`): LEDs blinking an identity code in step with the
+    /// genlock (see [`crate::active`]).
+    pub active_markers: crate::active::ActiveMarkersConfig,
     /// The electromagnetic tracker.
     pub tracker: TrackerConfig,
     /// Injected device faults (`[[sim.faults]]`), for testing the daemon's supervisor.
@@ -103,6 +110,19 @@ pub struct StageConfig {
     /// Free-running cameras: per-camera clocks replacing the random draws (`[[sim.camera-clocks]]`),
     /// e.g. a camera configured off its rate.
     pub camera_clocks: Vec<CameraClockConfig>,
+    /// Free-running cameras: largest stamp latency, s: each camera's host stamps are late by its own
+    /// constant latency, uniform in `[0, max)` (allowed 0..=1; default 0: stamps are true). Stamps
+    /// that lie so, by an offset the daemon cannot see from the stamps, are a USB stack stamping at
+    /// the end of a transfer or UVC cameras with pipelines of different depths; `[stage] sync =
+    /// "estimate"` recovers the offsets from the images.
+    pub camera_stamp_latency_max_s: f64,
+    /// Stage times of flashes every camera sees, s (each allowed 0..=86400; default none): while a
+    /// flash is lit (`flash-duration-s`), every camera frame whose exposure it lights gets one very
+    /// large blob (see [`crate::camera::flash_blob`]).
+    pub flash_at_s: Vec<f64>,
+    /// How long each flash lasts, s (allowed 0.001..=10; default 0.05: an LED slate, longer than an
+    /// exposure plus a frame period, so one frame is wholly lit and the first and last in part).
+    pub flash_duration_s: f64,
 }
 
 /// One free-running camera's clock, replacing its random draws (see [`StageConfig::free_running`]).
@@ -118,6 +138,10 @@ pub struct CameraClockConfig {
     /// absent = the random draw.
     #[serde(default)]
     pub drift_ppm: Option<f64>,
+    /// Its stamp latency, s (allowed 0..=1; see `camera-stamp-latency-max-s`); absent = the random
+    /// draw.
+    #[serde(default)]
+    pub stamp_latency_s: Option<f64>,
 }
 
 /// One injected device fault, in stage time (tick / rate, s).
@@ -226,9 +250,11 @@ impl Default for StageConfig {
             marker_radius_m: 0.007,
             walk_speed_m_s: 1.2,
             t_pose_s: 0.0,
+            gait: crate::performer::Gait::Circle,
             scenario: Scenario::Walk,
             wand_length_m: 0.5,
             rigid_props: 0,
+            active_markers: crate::active::ActiveMarkersConfig::default(),
             tracker: TrackerConfig::default(),
             faults: Vec::new(),
             camera_output: crate::image::CameraOutput::Centroids,
@@ -238,6 +264,9 @@ impl Default for StageConfig {
             camera_drift_ppm: 100.0,
             camera_jitter_us: 50.0,
             camera_clocks: Vec::new(),
+            camera_stamp_latency_max_s: 0.0,
+            flash_at_s: Vec::new(),
+            flash_duration_s: 0.05,
         }
     }
 }
@@ -327,6 +356,21 @@ impl StageConfig {
         check_f64("t-pose-s", self.t_pose_s, 0.0, 3600.0, " s")?;
         check_f64("wand-length-m", self.wand_length_m, 0.1, 2.0, " m")?;
         self.image.validate()?;
+        self.active_markers.validate()?;
+        if self.active_markers.enabled && self.free_running {
+            return Err(SimError::Config {
+                key: "active-markers.enabled",
+                value: "true".into(),
+                allowed: "not with free-running cameras (the LEDs blink in step with the genlock)".into(),
+            });
+        }
+        if self.active_markers.enabled && self.camera_output == crate::image::CameraOutput::Images {
+            return Err(SimError::Config {
+                key: "active-markers.enabled",
+                value: "true".into(),
+                allowed: "only with camera-output = \"centroids\" (not simulated for images)".into(),
+            });
+        }
         check_u32("rigid-props", self.rigid_props, 0, crate::rigid_props::MAX_PROPS, "")?;
         let t = &self.tracker;
         check_f64("tracker.rate-hz", t.rate_hz, 1.0, 960.0, " Hz")?;
@@ -351,7 +395,15 @@ impl StageConfig {
             if let Some(d) = c.drift_ppm {
                 check_f64("camera-clocks.drift-ppm", d, -100_000.0, 100_000.0, " ppm")?;
             }
+            if let Some(l) = c.stamp_latency_s {
+                check_f64("camera-clocks.stamp-latency-s", l, 0.0, 1.0, " s")?;
+            }
         }
+        check_f64("camera-stamp-latency-max-s", self.camera_stamp_latency_max_s, 0.0, 1.0, " s")?;
+        for &f in &self.flash_at_s {
+            check_f64("flash-at-s", f, 0.0, 86_400.0, " s")?;
+        }
+        check_f64("flash-duration-s", self.flash_duration_s, 0.001, 10.0, " s")?;
         Ok(())
     }
 }

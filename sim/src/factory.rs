@@ -326,7 +326,7 @@ impl SimCameraDriver {
             frame.data.truncate(frame.data.len() / 2);
         }
         let jitter_s = match self.clock {
-            Some(_) => crate::camera::timestamp_jitter_s(self.stage.config(), self.camera, tick),
+            Some(c) => c.stamp_latency_s + crate::camera::timestamp_jitter_s(self.stage.config(), self.camera, tick),
             None => 0.0,
         };
         let stamp = deadline.plus_ns((jitter_s * 1e9).round() as i64);
@@ -430,12 +430,12 @@ impl Driver for SimCameraDriver {
             if self.fault_at(FaultKind::Corrupt, tick) {
                 corrupt_centroids(&mut frame.centroids, self.stage.config().width, tick);
             }
-            // Free-running: the stamp is the mid-exposure time plus the stamp jitter, and the frame is
-            // not delivered before its stamp.
+            // Free-running: the stamp is the mid-exposure time plus the stamp latency and jitter, and
+            // the frame is not delivered before its stamp.
             let stamp = match self.clock {
-                Some(_) => {
+                Some(c) => {
                     let jitter_s = crate::camera::timestamp_jitter_s(self.stage.config(), self.camera, tick);
-                    deadline.plus_ns((jitter_s * 1e9).round() as i64)
+                    deadline.plus_ns(((jitter_s + c.stamp_latency_s) * 1e9).round() as i64)
                 }
                 None => deadline,
             };
@@ -728,6 +728,7 @@ mod tests {
             camera: 2,
             offset_s: None,
             drift_ppm: Some(30_000.0),
+            stamp_latency_s: None,
         });
         cfg.validate().unwrap();
         let b = crate::camera::camera_clocks(&cfg);

@@ -13,6 +13,7 @@
 //! - [`performer`]: skeleton, procedural gait, marker set, body capsules.
 //! - [`camera`]: the camera ring and the centroid renderer.
 //! - [`image`]: the image renderer, for cameras that send pixels (`camera-output = "images"`).
+//! - [`active`]: active markers blinking identity codes (`[sim.active-markers]`).
 //! - [`props`]: the calibration wand and the L-frame (scenarios `wand` and `lframe`).
 //! - [`tracker`]: the source frame and [`SimLibertyTransport`], the device end of the Liberty wire.
 //! - [`stage`]: [`Stage`], the whole stage, and its ground truth ([`TruthFrame`], [`TrackerTruth`]).
@@ -34,6 +35,7 @@
 //! assert_eq!(truth.markers.len(), 41);
 //! ```
 
+pub mod active;
 pub mod armature;
 pub mod camera;
 pub mod config;
@@ -50,6 +52,7 @@ pub mod scenarios;
 pub mod stage;
 pub mod tracker;
 
+pub use active::{ActiveMarkers, ActiveMarkersConfig};
 pub use camera::CameraClock;
 pub use camera::{MarkerStatus, Scene, SimCameraFrame};
 pub use config::{CameraClockConfig, Fault, FaultKind, Scenario, SimError, StageConfig, TrackerConfig};

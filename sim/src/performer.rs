@@ -28,6 +28,25 @@
 //! feet never go below z = 0 and hover at most `CONTACT_SOFTNESS_M * ln 4` (about 8 mm) above it; the
 //! vertical bob of the pelvis comes out of the leg geometry.
 //!
+//! # The planted gait
+//!
+//! The circle gait's stance foot slides (the pelvis glides at constant speed and nothing holds the foot),
+//! so it has no true contacts. [`Gait::Planted`] (`[sim] gait = "planted"`) walks the same circle at
+//! the same speed with footprints: each foot is flat and still on the floor for [`PLANTED_DUTY`] of the
+//! stride (a 10 % double support at each hand-over), then swings to its next footprint. Footprints lie
+//! under the path where the pelvis is at that stance's middle, half a hip width to the side, along the
+//! path's heading turned out 5 degrees; the swing foot travels between them around the circle (cubic
+//! smoothstep: it leaves and lands at zero speed) lifted by up to [`PLANTED_SWING_LIFT_M`]. The pelvis
+//! and upper body are the circle gait's at the same phase (a time-based cadence, stride
+//! [`PLANTED_NOMINAL_STRIDE_M`] rounded to a whole number per lap); the pelvis height is the highest
+//! that keeps both feet within 99 % of the leg's reach (a smooth minimum of the two legs' limits), and
+//! each leg is solved in closed form from the hip to its foot target: knee flexion by the law of
+//! cosines, the thigh turned so the knee's axis follows the foot's lateral axis, the ankle's rotation
+//! whatever puts the foot flat on its heading. So the stance ankle and toe stand still to rounding, the
+//! motion is C1 (the footprints' hand-overs included), and [`Performer::stance_intervals`] gives the
+//! true contacts. The legs' solution is the textbook two-link one (e.g. Tolani, Goswami and Badler,
+//! "Real-time inverse kinematics techniques for anthropomorphic limbs", Graphical Models 62, 2000).
+//!
 //! # Markers
 //!
 //! Each marker is defined by an anchor inside the body and an outward direction in its segment frame;
@@ -41,7 +60,8 @@
 use std::f64::consts::{FRAC_PI_2, TAU};
 
 use mocap_engine::skeleton::{JointKind, MarkerAttachment, Skeleton, SkeletonJoint, SkeletonPose, Subject};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
 
 /// Radius of the circle the pelvis walks around, m (centred on the world origin).
 pub const PATH_RADIUS_M: f64 = 1.2;
@@ -58,6 +78,27 @@ pub const MARKER_BASE_M: f64 = 0.002;
 pub const T_POSE_PELVIS_HEIGHT_M: f64 = 0.99;
 /// Time the walk takes to blend from its starting T-pose into the gait, s ([`Performer::walk_pose`]).
 pub const T_POSE_BLEND_S: f64 = 1.0;
+/// Fraction of a stride each foot is on the floor in the planted gait (normal walking: about 60 %, so
+/// each step starts with a 10 % double support).
+pub const PLANTED_DUTY: f64 = 0.6;
+/// Stride length (two steps) the planted gait aims for, m; the actual stride is adjusted so a lap holds a
+/// whole number of strides (8: 0.94 m). Shorter than the circle gait's: a foot that stays flat on the
+/// floor through its whole stance (no heel strike, no heel rise) reaches less far under the hip.
+pub const PLANTED_NOMINAL_STRIDE_M: f64 = 1.0;
+/// Height the planted gait's swing foot is lifted at mid-swing, m.
+pub const PLANTED_SWING_LIFT_M: f64 = 0.06;
+/// Largest hip-to-ankle distance of the planted gait, as a fraction of the leg's length (hip to knee
+/// plus knee to ankle): the knee never straightens past about 16 degrees, so the leg inverse kinematics
+/// stays away from the singular straight knee.
+const PLANTED_REACH: f64 = 0.99;
+/// Gait phase (fraction of a stride from the left heel strike) that the planted walk holds during its
+/// starting T-pose: half-way through the double support, both feet down.
+const PLANTED_HOLD_PHASE: f64 = 0.05;
+/// Temperature of the smooth minimum that sets the planted gait's pelvis height from its two legs'
+/// reach, m.
+const PLANTED_HEIGHT_SOFTNESS_M: f64 = 0.005;
+/// Toe-out of both feet (and both gaits), rad.
+const TOE_OUT_RAD: f64 = 5.0 * std::f64::consts::PI / 180.0;
 
 /// Names of the joints (and of their segments), in skeleton order: every parent comes before its
 /// children.
@@ -144,6 +185,8 @@ const FOOT_RADIUS_M: f64 = 0.04;
 /// Foot capsule end points in the ankle frame (heel, ball of the foot).
 const FOOT_HEEL: [f64; 3] = [-0.05, 0.0, -0.04];
 const FOOT_BALL: [f64; 3] = [0.15, 0.0, -0.04];
+/// Height of the ankle joint above the floor when the foot is flat on it (sole on the floor), m.
+const ANKLE_FLAT_Z_M: f64 = FOOT_RADIUS_M - FOOT_HEEL[2];
 
 /// One joint of the skeleton.
 #[derive(Debug, Clone, PartialEq)]
@@ -232,6 +275,149 @@ pub struct Performer {
     marker_radius_m: f64,
     speed_m_s: f64,
     stride_m: f64,
+    gait: Gait,
+    planted: Option<Planted>,
+}
+
+/// Which walk [`Performer::pose`] and [`Performer::walk_pose`] do (`[sim] gait`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Gait {
+    /// Joint angles scripted as functions of the distance walked, the pelvis gliding around the circle
+    /// and the body lowered onto its lowest foot: smooth, but the stance foot slides (0.5-1 m/s).
+    #[default]
+    Circle,
+    /// Footprints: each foot stays flat and still on the floor through its stance, the legs solved by
+    /// inverse kinematics from the pelvis to the feet (see the module documentation).
+    Planted,
+}
+
+/// A foot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// The left foot.
+    Left,
+    /// The right foot.
+    Right,
+}
+
+impl Side {
+    /// Both sides, left first.
+    pub const BOTH: [Side; 2] = [Side::Left, Side::Right];
+
+    /// Index of this side's ankle joint.
+    pub fn ankle(self) -> usize {
+        match self {
+            Side::Left => L_ANKLE,
+            Side::Right => R_ANKLE,
+        }
+    }
+
+    /// Index of this side's toe joint.
+    pub fn toe(self) -> usize {
+        match self {
+            Side::Left => L_TOE,
+            Side::Right => R_TOE,
+        }
+    }
+
+    fn hip(self) -> usize {
+        match self {
+            Side::Left => L_HIP,
+            Side::Right => R_HIP,
+        }
+    }
+
+    fn knee(self) -> usize {
+        match self {
+            Side::Left => L_KNEE,
+            Side::Right => R_KNEE,
+        }
+    }
+
+    /// +1 on the left (the performer's +y), -1 on the right.
+    fn sign(self) -> f64 {
+        match self {
+            Side::Left => 1.0,
+            Side::Right => -1.0,
+        }
+    }
+
+    /// Gait phase of this foot's heel strike (the right one half a stride after the left).
+    fn phase_offset(self) -> f64 {
+        match self {
+            Side::Left => 0.0,
+            Side::Right => 0.5,
+        }
+    }
+}
+
+/// One true foot contact of the planted gait: from `start_s` to `end_s` (stage time, s) the foot's
+/// ankle and toe joints do not move.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stance {
+    /// Which foot.
+    pub side: Side,
+    /// Stage time the foot lands (0 for a stance that the take starts in), s.
+    pub start_s: f64,
+    /// Stage time it lifts, s.
+    pub end_s: f64,
+}
+
+/// The planted gait's timing (from [`Performer::with_gait`]).
+#[derive(Debug, Clone, PartialEq)]
+struct Planted {
+    /// Stride length, m.
+    stride_m: f64,
+    /// Stride duration, s.
+    stride_s: f64,
+}
+
+/// Where the planted gait is after a time: gait phase, distance walked and the blend weights out of the
+/// starting T-pose.
+#[derive(Debug, Clone, Copy)]
+struct PlantedClock {
+    /// Strides since a left heel strike.
+    phase: f64,
+    /// Distance along the path, m.
+    d: f64,
+    /// Weight of the upper body's gait rotations (smoothstep of the blend).
+    w: f64,
+    /// Weight of the pelvis's oscillations, its height and the toe-out (the quintic smootherstep, flat
+    /// to second order at the blend's start: see [`Performer::walk_pose`]).
+    w_p: f64,
+}
+
+/// Where a foot is put down: polar angle and radius of its ankle around the circle's centre, heading
+/// of the foot (rad, world z).
+#[derive(Debug, Clone, Copy)]
+struct Footprint {
+    angle: f64,
+    radius: f64,
+    heading: f64,
+}
+
+impl Footprint {
+    fn ankle(&self) -> Point3<f64> {
+        p(self.radius * self.angle.cos(), self.radius * self.angle.sin(), ANKLE_FLAT_Z_M)
+    }
+}
+
+/// A foot's target: the ankle's world position and the foot's world rotation; whether it is in stance.
+#[derive(Debug, Clone, Copy)]
+struct FootTarget {
+    ankle: Point3<f64>,
+    rotation: UnitQuaternion<f64>,
+}
+
+/// The gait's local rotations and pelvis terms at one gait phase ([`Performer::gait_pose`]).
+struct GaitTerms {
+    local: [UnitQuaternion<f64>; JOINT_COUNT],
+    pelvis_yaw: f64,
+    pelvis_roll: f64,
+    lean: f64,
+    tilt: f64,
+    sway: f64,
 }
 
 fn v(x: f64, y: f64, z: f64) -> Vector3<f64> {
@@ -519,6 +705,8 @@ impl Performer {
             marker_radius_m,
             speed_m_s: walk_speed_m_s.max(0.0),
             stride_m: lap / strides,
+            gait: Gait::Circle,
+            planted: None,
         };
         performer.markers = performer.place_markers();
         performer
@@ -549,9 +737,61 @@ impl Performer {
         self.speed_m_s
     }
 
-    /// Stride length (two steps), m.
+    /// Stride length (two steps) of the gait walked, m.
     pub fn stride_m(&self) -> f64 {
-        self.stride_m
+        self.planted.as_ref().map_or(self.stride_m, |pl| pl.stride_m)
+    }
+
+    /// The same performer walking `gait`. The planted gait needs a speed above zero: standing still,
+    /// both gaits are the same standing pose.
+    pub fn with_gait(mut self, gait: Gait) -> Performer {
+        self.gait = gait;
+        self.planted = None;
+        if gait == Gait::Planted && self.speed_m_s > 0.0 {
+            let lap = TAU * PATH_RADIUS_M;
+            let stride_m = lap / (lap / PLANTED_NOMINAL_STRIDE_M).round().max(1.0);
+            self.planted = Some(Planted { stride_m, stride_s: stride_m / self.speed_m_s });
+        }
+        self
+    }
+
+    /// The gait walked.
+    pub fn gait(&self) -> Gait {
+        self.gait
+    }
+
+    /// The true foot contacts of the planted gait walked from stage time 0 with a starting T-pose of
+    /// `t_pose_s` seconds (as [`Performer::walk_pose`]; 0 for [`Performer::pose`]), every stance that
+    /// begins before `until_s`, ordered by start. A stance the walk starts in begins at 0; the last may
+    /// end after `until_s`. Empty for the circle gait, whose feet never stand still while walking.
+    pub fn stance_intervals(&self, t_pose_s: f64, until_s: f64) -> Vec<Stance> {
+        let Some(pl) = &self.planted else { return Vec::new() };
+        let hold = t_pose_s.max(0.0);
+        let first_phase = if hold > 0.0 { PLANTED_HOLD_PHASE } else { 0.0 };
+        let last_phase = self.planted_clock(pl, until_s, hold).phase;
+        let mut out = Vec::new();
+        for side in Side::BOTH {
+            let mut k = (first_phase - side.phase_offset()).floor() - 1.0;
+            loop {
+                let land = k + side.phase_offset();
+                if land >= last_phase {
+                    break;
+                }
+                k += 1.0;
+                let end_s = self.phase_time(pl, land + PLANTED_DUTY, hold);
+                if end_s <= 0.0 || land + PLANTED_DUTY <= first_phase {
+                    continue;
+                }
+                let start_s = if hold > 0.0 && land <= PLANTED_HOLD_PHASE {
+                    0.0
+                } else {
+                    self.phase_time(pl, land, hold).max(0.0)
+                };
+                out.push(Stance { side, start_s, end_s });
+            }
+        }
+        out.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
+        out
     }
 
     /// Time of one lap of the circle, s (`None` when standing still). The motion repeats with it.
@@ -592,6 +832,9 @@ impl Performer {
 
     /// The pose at stage time `t` (seconds): walking from `t = 0`.
     pub fn pose(&self, t: f64) -> Pose {
+        if let Some(pl) = &self.planted {
+            return self.planted_pose(pl, t, 0.0).0;
+        }
         self.gait_pose(self.speed_m_s * t, 1.0, t)
     }
 
@@ -600,7 +843,15 @@ impl Performer {
     /// [`T_POSE_BLEND_S`] (every local rotation slerped from the identity to the gait's with a smoothstep
     /// weight, and the distance walked the integral of that weight times the speed, so the motion stays
     /// C1). `t_pose_s <= 0` is [`Performer::pose`].
+    ///
+    /// The planted gait holds its T-pose with the feet flat on the floor and starts from it the same
+    /// way, except that the pelvis's height, its oscillations and the toe-out blend in with the quintic
+    /// smootherstep (flat to second order, so the straight knees of the T-pose start bending smoothly)
+    /// and the steps keep their cadence from the start: the first steps are short, as the pelvis is slow.
     pub fn walk_pose(&self, t: f64, t_pose_s: f64) -> Pose {
+        if let Some(pl) = &self.planted {
+            return self.planted_pose(pl, t, t_pose_s.max(0.0)).0;
+        }
         if t_pose_s <= 0.0 {
             return self.pose(t);
         }
@@ -674,6 +925,28 @@ impl Performer {
         let alpha = d / PATH_RADIUS_M; // angle around the circle
         let heading = alpha + FRAC_PI_2;
         let th = TAU * d / self.stride_m; // gait phase angle: 0 = left heel strike
+        let GaitTerms { mut local, pelvis_yaw, pelvis_roll, lean, tilt, sway } = self.gait_terms(th);
+
+        let centre = v(PATH_RADIUS_M * alpha.cos(), PATH_RADIUS_M * alpha.sin(), 0.0);
+        let root = if w >= 1.0 {
+            let sideways = rz(heading) * v(0.0, sway, 0.0);
+            let rotation = rz(heading + pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt);
+            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+        } else {
+            // Fractional powers of rotations (exact and defined for every angle, unlike slerp near pi).
+            let frac = |q: UnitQuaternion<f64>| UnitQuaternion::from_scaled_axis(q.scaled_axis() * w);
+            for q in &mut local {
+                *q = frac(*q);
+            }
+            let sideways = rz(heading) * v(0.0, w * sway, 0.0);
+            let rotation = rz(heading) * frac(rz(pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt));
+            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+        };
+        self.grounded(root, &local, t)
+    }
+
+    /// The gait's local rotations and pelvis terms at gait phase angle `th` (rad; 0 = left heel strike).
+    fn gait_terms(&self, th: f64) -> GaitTerms {
         let (c, s) = (th.cos(), th.sin());
         // Lean into the (left) turn: half of the angle that balances the centripetal acceleration.
         let lean = 0.5 * (self.speed_m_s * self.speed_m_s / (PATH_RADIUS_M * 9.81)).atan();
@@ -715,22 +988,164 @@ impl Performer {
         local[L_ANKLE] = ry(-ankle_l);
         local[R_ANKLE] = ry(-ankle_r);
 
-        let centre = v(PATH_RADIUS_M * alpha.cos(), PATH_RADIUS_M * alpha.sin(), 0.0);
-        let root = if w >= 1.0 {
-            let sideways = rz(heading) * v(0.0, sway, 0.0);
-            let rotation = rz(heading + pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt);
-            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+        GaitTerms { local, pelvis_yaw, pelvis_roll, lean, tilt, sway }
+    }
+
+    /// The planted gait's clock at stage time `t` with a starting T-pose of `hold` seconds (0: none).
+    /// The phase advances at the full cadence from the end of the hold; the distance walked is the
+    /// smoothstep-weighted one of [`Performer::walk_pose`].
+    fn planted_clock(&self, pl: &Planted, t: f64, hold: f64) -> PlantedClock {
+        if hold <= 0.0 {
+            return PlantedClock { phase: t / pl.stride_s, d: self.speed_m_s * t, w: 1.0, w_p: 1.0 };
+        }
+        let tau = t - hold;
+        let u = (tau / T_POSE_BLEND_S).clamp(0.0, 1.0);
+        let walked_s = if tau >= T_POSE_BLEND_S {
+            tau - 0.5 * T_POSE_BLEND_S
         } else {
-            // Fractional powers of rotations (exact and defined for every angle, unlike slerp near pi).
-            let frac = |q: UnitQuaternion<f64>| UnitQuaternion::from_scaled_axis(q.scaled_axis() * w);
-            for q in &mut local {
-                *q = frac(*q);
-            }
-            let sideways = rz(heading) * v(0.0, w * sway, 0.0);
-            let rotation = rz(heading) * frac(rz(pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt));
-            Isometry3::from_parts(Translation3::from(centre + sideways), rotation)
+            (u.powi(3) - 0.5 * u.powi(4)) * T_POSE_BLEND_S
         };
-        self.grounded(root, &local, t)
+        PlantedClock {
+            phase: PLANTED_HOLD_PHASE + tau.max(0.0) / pl.stride_s,
+            d: self.speed_m_s * walked_s,
+            w: u * u * (3.0 - 2.0 * u),
+            w_p: u.powi(3) * (10.0 - 15.0 * u + 6.0 * u * u),
+        }
+    }
+
+    /// Stage time at which the planted gait reaches `phase` (the inverse of [`Performer::planted_clock`]
+    /// after the hold; phases before the hold's map to times before its end).
+    fn phase_time(&self, pl: &Planted, phase: f64, hold: f64) -> f64 {
+        if hold <= 0.0 {
+            phase * pl.stride_s
+        } else {
+            hold + (phase - PLANTED_HOLD_PHASE) * pl.stride_s
+        }
+    }
+
+    /// Footprint of stance `k` of foot `side` (it lands at phase `k + phase_offset`): under the path
+    /// where the pelvis is at mid-stance, the track half a hip width to its side, the foot along the
+    /// path's heading turned out by the toe-out. Stances that have begun when the walk starts out of a
+    /// T-pose stand where the T-pose put the feet.
+    fn footprint(&self, pl: &Planted, side: Side, k: f64, hold: f64) -> Footprint {
+        let land = k + side.phase_offset();
+        let radius = PATH_RADIUS_M - side.sign() * self.joints[side.hip()].offset_m.y.abs();
+        if hold > 0.0 && land <= PLANTED_HOLD_PHASE {
+            return Footprint { angle: 0.0, radius, heading: FRAC_PI_2 };
+        }
+        let c = self.planted_clock(pl, self.phase_time(pl, land + 0.5 * PLANTED_DUTY, hold), hold);
+        let angle = c.d / PATH_RADIUS_M;
+        Footprint { angle, radius, heading: angle + FRAC_PI_2 + side.sign() * TOE_OUT_RAD * c.w_p }
+    }
+
+    /// Where foot `side` is at gait phase `phase`: on its footprint through the stance; in swing carried
+    /// from one footprint to the next around the circle (polar angle, radius and heading by the cubic
+    /// smoothstep, so it leaves and lands at zero speed), lifted by `PLANTED_SWING_LIFT_M sin^3(pi u)`
+    /// (zero speed and acceleration at both ends: a foot lifted from under a straight leg, as the first
+    /// step out of the T-pose is, bends the knee by the square root of the lift, which stays C1 only if
+    /// the lift starts as u^3), flat.
+    fn foot_target(&self, pl: &Planted, side: Side, phase: f64, hold: f64) -> FootTarget {
+        let psi = phase - side.phase_offset();
+        let k = psi.floor();
+        let f = psi - k;
+        let a = self.footprint(pl, side, k, hold);
+        if f < PLANTED_DUTY {
+            return FootTarget { ankle: a.ankle(), rotation: rz(a.heading) };
+        }
+        let b = self.footprint(pl, side, k + 1.0, hold);
+        let u = (f - PLANTED_DUTY) / (1.0 - PLANTED_DUTY);
+        let s = u * u * (3.0 - 2.0 * u);
+        let lerp = |x: f64, y: f64| x + (y - x) * s;
+        let (angle, radius) = (lerp(a.angle, b.angle), lerp(a.radius, b.radius));
+        let lift = PLANTED_SWING_LIFT_M * (std::f64::consts::PI * u).sin().powi(3);
+        FootTarget {
+            ankle: p(radius * angle.cos(), radius * angle.sin(), ANKLE_FLAT_Z_M + lift),
+            rotation: rz(lerp(a.heading, b.heading)),
+        }
+    }
+
+    /// The planted gait's pelvis at clock `c` with its height left at 0, and the upper body's local
+    /// rotations (the circle gait's at the same phase, weighted by the blend).
+    fn planted_root(&self, c: &PlantedClock) -> (Isometry3<f64>, [UnitQuaternion<f64>; JOINT_COUNT]) {
+        let th = TAU * c.phase;
+        let GaitTerms { mut local, pelvis_yaw, pelvis_roll, lean, tilt, sway } = self.gait_terms(th);
+        let frac = |q: UnitQuaternion<f64>, w: f64| UnitQuaternion::from_scaled_axis(q.scaled_axis() * w);
+        for q in &mut local {
+            *q = frac(*q, c.w);
+        }
+        let alpha = c.d / PATH_RADIUS_M;
+        let heading = alpha + FRAC_PI_2;
+        let centre = v(PATH_RADIUS_M * alpha.cos(), PATH_RADIUS_M * alpha.sin(), 0.0);
+        let sideways = rz(heading) * v(0.0, c.w_p * sway, 0.0);
+        let rotation = rz(heading) * frac(rz(pelvis_yaw) * rx(pelvis_roll - lean) * ry(tilt), c.w_p);
+        (Isometry3::from_parts(Translation3::from(centre + sideways), rotation), local)
+    }
+
+    /// Analytic inverse kinematics of leg `side` from the pelvis pose `root` to the foot `target`:
+    /// the knee's flexion from the hip-ankle distance (law of cosines), the thigh turned so the ankle
+    /// lands on the target with the knee's hinge axis as close as it can be to the foot's lateral axis
+    /// (the leg swings in the foot's plane, so the foot's heading is taken by the hip, not the ankle),
+    /// the ankle's rotation whatever puts the foot in its target rotation. Returns the hip, knee and
+    /// ankle local rotations and how far the target is beyond the leg's reach (m, <= 0 when reached).
+    fn leg_ik(
+        &self,
+        root: &Isometry3<f64>,
+        side: Side,
+        target: &FootTarget,
+    ) -> (UnitQuaternion<f64>, UnitQuaternion<f64>, UnitQuaternion<f64>, f64) {
+        let l1 = self.joints[side.knee()].offset_m.norm();
+        let l2 = self.joints[side.ankle()].offset_m.norm();
+        let hip = root * Point3::from(self.joints[side.hip()].offset_m);
+        let d = target.ankle - hip;
+        let dist = d.norm();
+        let excess = dist - (l1 + l2);
+        let kappa = ((dist * dist - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)).clamp(-1.0, 1.0).acos();
+        // The ankle in the thigh's frame (thigh along -z, the knee flexing about +y).
+        let a = v(-l2 * kappa.sin(), 0.0, -l1 - l2 * kappa.cos()).normalize();
+        let u = if dist > 1e-12 { d / dist } else { -Vector3::z() };
+        let lateral = target.rotation * Vector3::y();
+        let k = (lateral - u * lateral.dot(&u)).try_normalize(1e-12).unwrap_or_else(|| u.cross(&Vector3::x()));
+        let from = Matrix3::from_columns(&[a, Vector3::y(), a.cross(&Vector3::y())]);
+        let to = Matrix3::from_columns(&[u, k, u.cross(&k)]);
+        let thigh = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(to * from.transpose()));
+        let knee = ry(kappa);
+        let ankle = (thigh * knee).inverse() * target.rotation;
+        (root.rotation.inverse() * thigh, knee, ankle, excess)
+    }
+
+    /// The planted gait's pose at stage time `t` with a starting T-pose of `hold` seconds, and the
+    /// largest amount by which a foot target was beyond its leg's reach (m; <= 0: both feet on target).
+    ///
+    /// The pelvis height: for each foot, the highest pelvis that keeps the foot's target within
+    /// `PLANTED_REACH` of the leg's length (the hip on the sphere of that radius about the target, over
+    /// the hip's horizontal place, which does not depend on the height); the smooth minimum of the two
+    /// (log-sum-exp, [`PLANTED_HEIGHT_SOFTNESS_M`]: never above either, C-infinity in them), so the
+    /// pelvis rides as high as the legs allow with the knees never straight. Out of the T-pose the
+    /// reach fraction blends from 1 (straight legs) and the temperature from 0 (the exact minimum: the
+    /// T-pose's own height) with the clock's `w_p`; both weights start flat, so the height stays C1.
+    fn planted_pose(&self, pl: &Planted, t: f64, hold: f64) -> (Pose, f64) {
+        let c = self.planted_clock(pl, t, hold);
+        let (mut root, mut local) = self.planted_root(&c);
+        let leg = self.joints[L_KNEE].offset_m.norm() + self.joints[L_ANKLE].offset_m.norm();
+        let reach = leg * (1.0 - c.w_p * (1.0 - PLANTED_REACH));
+        let targets = Side::BOTH.map(|side| self.foot_target(pl, side, c.phase, hold));
+        let limits = Side::BOTH.map(|side| {
+            let target = &targets[side as usize];
+            let hip = root * Point3::from(self.joints[side.hip()].offset_m);
+            let horizontal = (target.ankle - hip).xy().norm();
+            target.ankle.z + (reach * reach - horizontal * horizontal).max(0.0).sqrt() - hip.z
+        });
+        root.translation.vector.z =
+            if c.w_p > 0.0 { soft_min(&limits, c.w_p * PLANTED_HEIGHT_SOFTNESS_M) } else { limits[0].min(limits[1]) };
+        let mut worst = f64::NEG_INFINITY;
+        for side in Side::BOTH {
+            let (hip, knee, ankle, excess) = self.leg_ik(&root, side, &targets[side as usize]);
+            local[side.hip()] = hip;
+            local[side.knee()] = knee;
+            local[side.ankle()] = ankle;
+            worst = worst.max(excess);
+        }
+        (Pose { time_s: t, world_from_segment: self.forward_kinematics(root, &local) }, worst)
     }
 
     /// Forward kinematics from `root` and `local`, then the whole body lifted so its lowest foot touches
@@ -1181,6 +1596,237 @@ mod tests {
         // Knee and elbow peak at 70 and 90 deg; hip and shoulder combine three axes (>= 55 and 60 deg).
         assert!(knee.to_degrees() > 65.0 && elbow.to_degrees() > 85.0, "knee {knee}, elbow {elbow}");
         assert!(hip.to_degrees() > 55.0 && shoulder.to_degrees() > 60.0, "hip {hip}, shoulder {shoulder}");
+    }
+
+    fn planted() -> Performer {
+        Performer::new(0.007, 1.2).with_gait(Gait::Planted)
+    }
+
+    /// The planted gait's pelvis heights are an adult's walking (below the T-pose's 0.99 m, a bob of
+    /// 2-8 cm: the stance leg's knee never straight), the stride 0.94 m (8 per lap); the circle gait is
+    /// untouched by the choice; standing still both are the standing pose.
+    #[test]
+    fn planted_gait_heights_and_stride() {
+        let p = planted();
+        assert!((p.stride_m() - TAU * PATH_RADIUS_M / 8.0).abs() < 1e-12);
+        let z: Vec<f64> = (0..400).map(|k| p.pose(k as f64 / 400.0).joint_position(PELVIS).z).collect();
+        let (lo, hi) = (z.iter().copied().fold(f64::INFINITY, f64::min), z.iter().copied().fold(0.0, f64::max));
+        println!("planted: stride {:.4} m; pelvis {lo:.4} .. {hi:.4} m", p.stride_m());
+        assert!(hi < T_POSE_PELVIS_HEIGHT_M && hi > 0.93, "{hi}");
+        assert!((0.02..0.08).contains(&(hi - lo)), "bob {}", hi - lo);
+        assert_eq!(Performer::new(0.007, 1.2).with_gait(Gait::Circle).pose(2.3), performer().pose(2.3));
+        let still = Performer::new(0.007, 0.0).with_gait(Gait::Planted);
+        assert_eq!(still.pose(1.0), Performer::new(0.007, 0.0).pose(1.0));
+        assert!(still.stance_intervals(1.0, 5.0).is_empty());
+    }
+
+    /// Sample times of the planted tests: 12 s at 240 Hz.
+    fn planted_times() -> impl Iterator<Item = f64> {
+        (0..12 * 240).map(|k| k as f64 / 240.0)
+    }
+
+    /// Every foot target is reached (the analytic leg IK is exact: no target beyond the leg), with and
+    /// without the starting T-pose; joint angles stay within the subject's limits (knee 0..150, hip
+    /// under 150, ankle under 90 degrees: `Performer::subject`) and the knee never straightens fully
+    /// except in the T-pose itself.
+    #[test]
+    fn planted_feet_are_always_reached() {
+        let p = planted();
+        let pl = p.planted.clone().unwrap();
+        for hold in [0.0, 1.5] {
+            let (mut worst, mut knee_max, mut ankle_max, mut hip_max) = (f64::NEG_INFINITY, 0.0f64, 0.0f64, 0.0f64);
+            for t in planted_times() {
+                let (pose, excess) = p.planted_pose(&pl, t, hold);
+                worst = worst.max(excess);
+                let sp = p.skeleton_pose(&pose);
+                for side in Side::BOTH {
+                    knee_max = knee_max.max(sp.rotations[side.knee()].angle());
+                    ankle_max = ankle_max.max(sp.rotations[side.ankle()].angle());
+                    hip_max = hip_max.max(sp.rotations[side.hip()].angle());
+                    // Flexion only: the hinge about +y, positive.
+                    let k = sp.rotations[side.knee()].scaled_axis();
+                    assert!(k.x.abs() < 1e-9 && k.z.abs() < 1e-9 && k.y >= 0.0, "knee {k:?} at {t}");
+                }
+            }
+            println!(
+                "hold {hold}: reach excess max {:.4} m; knee max {:.1}, ankle {:.1}, hip {:.1} deg",
+                worst,
+                knee_max.to_degrees(),
+                ankle_max.to_degrees(),
+                hip_max.to_degrees()
+            );
+            // The T-pose's straight legs reach exactly (excess 0, to rounding); walking, at least 0.5 %.
+            assert!(worst < 1e-9, "a foot out of reach by {worst} m");
+            assert!(knee_max.to_degrees() < 150.0 && ankle_max.to_degrees() < 90.0 && hip_max.to_degrees() < 150.0);
+        }
+    }
+
+    /// The stance feet stay put: over every true stance (`stance_intervals`), ankle and toe joints stay
+    /// within 1e-6 m of where they landed (the IK is exact to rounding; acos of a nearly straight knee
+    /// loses about sqrt(eps) ~ 1e-8 rad, 1e-8 m at the foot), flat on the floor (ankle 8 cm up, the
+    /// sole's lowest point at z = 0 to 1e-9). Between stances the foot moves: its speed is over 0.05 m/s
+    /// in the middle 80 % of every swing, so the intervals are the true contacts and nothing else is.
+    #[test]
+    fn planted_stance_feet_do_not_move() {
+        let p = planted();
+        for hold in [0.0, 1.5] {
+            let stances = p.stance_intervals(hold, 12.0);
+            assert!(stances.len() >= 2 * 12, "{} stances in 12 s", stances.len());
+            let mut worst = 0.0f64;
+            for s in &stances {
+                let at = |t: f64| p.walk_pose(t, hold);
+                let (a0, t0) =
+                    (at(s.start_s).joint_position(s.side.ankle()), at(s.start_s).joint_position(s.side.toe()));
+                assert!((a0.z - ANKLE_FLAT_Z_M).abs() < 1e-9, "ankle at {} on landing at {}", a0.z, s.start_s);
+                let n = ((s.end_s - s.start_s) * 240.0).ceil() as usize;
+                for i in 0..=n {
+                    let t = s.start_s + (s.end_s - s.start_s) * i as f64 / n as f64;
+                    let pose = at(t);
+                    worst = worst.max((pose.joint_position(s.side.ankle()) - a0).norm());
+                    worst = worst.max((pose.joint_position(s.side.toe()) - t0).norm());
+                    let caps = p.world_capsules(&pose);
+                    let foot = caps
+                        [p.capsules().iter().position(|c| c.name == ["l_foot", "r_foot"][s.side as usize]).unwrap()];
+                    assert!(
+                        (foot.a.z - foot.radius_m).abs() < 1e-9 && (foot.b.z - foot.radius_m).abs() < 1e-9,
+                        "not flat at {t}"
+                    );
+                }
+            }
+            println!("hold {hold}: {} stances, stance foot moved at most {worst:.2e} m", stances.len());
+            assert!(worst < 1e-6, "{worst}");
+            // Swing: consecutive stances of one foot, the middle of the gap between them.
+            for side in Side::BOTH {
+                let own: Vec<&Stance> = stances.iter().filter(|s| s.side == side).collect();
+                for pair in own.windows(2) {
+                    let (a, b) = (pair[0].end_s, pair[1].start_s);
+                    assert!(b > a + 0.2, "swing {a}..{b} too short");
+                    for i in 1..10 {
+                        let t = a + (b - a) * i as f64 / 10.0;
+                        let h = 1e-3;
+                        let v = (p.walk_pose(t + h, hold).joint_position(side.ankle())
+                            - p.walk_pose(t - h, hold).joint_position(side.ankle()))
+                        .norm()
+                            / (2.0 * h);
+                        assert!(v > 0.05, "{side:?} foot still ({v} m/s) in swing at {t}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Floor: no capsule under it ever (1e-9 m); the swing foot clears it (its lowest point at least
+    /// 1 mm up in the middle 80 % of every swing and 2 cm in the middle half: the lift is 6 cm sin^3,
+    /// 1.8 mm at a tenth of the swing, 2.1 cm at a quarter); one foot always on it.
+    #[test]
+    fn planted_feet_stay_on_or_above_the_floor() {
+        let p = planted();
+        let hold = 1.5;
+        let stances = p.stance_intervals(hold, 12.0);
+        let foot_idx =
+            |side: Side| p.capsules().iter().position(|c| c.name == ["l_foot", "r_foot"][side as usize]).unwrap();
+        let mut min_clear = f64::INFINITY;
+        for t in planted_times() {
+            let pose = p.walk_pose(t, hold);
+            let caps = p.world_capsules(&pose);
+            let low = caps.iter().map(|c| c.a.z.min(c.b.z) - c.radius_m).fold(f64::INFINITY, f64::min);
+            assert!(low >= -1e-9, "under the floor at {t}: {low}");
+            assert!(low < 1e-9, "nobody on the floor at {t}: {low}");
+            for side in Side::BOTH {
+                let own: Vec<&Stance> = stances.iter().filter(|s| s.side == side).collect();
+                for pair in own.windows(2) {
+                    let (a, b) = (pair[0].end_s, pair[1].start_s);
+                    let c = caps[foot_idx(side)];
+                    let clear = c.a.z.min(c.b.z) - c.radius_m;
+                    if t > a + 0.1 * (b - a) && t < b - 0.1 * (b - a) {
+                        min_clear = min_clear.min(clear);
+                        assert!(clear > 0.001, "{side:?} swing foot {clear} m up at {t}");
+                    }
+                    if t > a + 0.25 * (b - a) && t < b - 0.25 * (b - a) {
+                        assert!(clear > 0.02, "{side:?} swing foot {clear} m up at {t}");
+                    }
+                }
+            }
+        }
+        println!("swing foot clearance (middle 80 % of swing) at least {:.1} mm", min_clear * 1e3);
+    }
+
+    /// C1 and on the circle at the speed: velocity changes shrink with the step (the test of
+    /// `motion_is_periodic_and_smooth`) through the hold, the blend and the steps' hand-overs; the pelvis
+    /// goes round the circle (1.2 m +- 3 cm) at 1.2 m/s (lap time +-0.1 %), periodic over a lap.
+    #[test]
+    fn planted_gait_is_smooth_periodic_and_on_the_circle() {
+        let p = planted();
+        let period = p.period_s().unwrap();
+        for t in [0.3, 2.9] {
+            let (a, b) = (p.marker_positions(&p.pose(t)), p.marker_positions(&p.pose(t + period)));
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).norm() < 1e-9, "not periodic at {t}");
+            }
+        }
+        for hold in [0.0, 1.5] {
+            let vel = |t: f64, h: f64| -> Vec<Vector3<f64>> {
+                let a = p.marker_positions(&p.walk_pose(t - h, hold));
+                let b = p.marker_positions(&p.walk_pose(t + h, hold));
+                let mut v: Vec<Vector3<f64>> = a.iter().zip(&b).map(|(x, y)| (y - x) / (2.0 * h)).collect();
+                let (ja, jb) = (p.walk_pose(t - h, hold).joint_positions(), p.walk_pose(t + h, hold).joint_positions());
+                v.extend(ja.iter().zip(&jb).map(|(x, y)| (y - x) / (2.0 * h)));
+                v
+            };
+            let max_dv = |h: f64| -> (f64, f64, f64, usize) {
+                let (mut dv, mut vmax, mut when, mut which) = (0.0f64, 0.0f64, 0.0, 0);
+                for k in 0..2500 {
+                    let t = 1.2 + k as f64 * 0.0021;
+                    let (v0, v1) = (vel(t, h), vel(t + h, h));
+                    for (i, (a, b)) in v0.iter().zip(&v1).enumerate() {
+                        if (a - b).norm() > dv {
+                            (dv, when, which) = ((a - b).norm(), t, i);
+                        }
+                        vmax = vmax.max(a.norm());
+                    }
+                }
+                (dv, vmax, when, which)
+            };
+            let ((dv1, vmax, when, which), (dv2, _, _, _)) = (max_dv(1e-3), max_dv(0.5e-3));
+            println!(
+                "hold {hold}: max speed {vmax:.2} m/s; velocity change {dv1:.4} over 1 ms (at {when:.4} s, point {which}), {dv2:.4} over 0.5 ms"
+            );
+            assert!(vmax < 8.0, "{vmax}");
+            assert!(dv2 < 0.6 * dv1, "velocity jumps: {dv1} over 1 ms, {dv2} over 0.5 ms");
+        }
+        let mut length = 0.0;
+        let mut last = p.pose(0.0).joint_position(PELVIS);
+        for k in 1..=1200 {
+            let q = p.pose(period * k as f64 / 1200.0).joint_position(PELVIS);
+            assert!((q.x.hypot(q.y) - PATH_RADIUS_M).abs() < 0.03, "off the circle: {q}");
+            length += (q.xy() - last.xy()).norm();
+            last = q;
+        }
+        let along = length / period;
+        println!("pelvis ground speed {along:.3} m/s (path with its sway)");
+        assert!((along - 1.2).abs() < 0.06, "{along}");
+    }
+
+    /// The hold is the T-pose (joints relative to the pelvis equal the rest pose's to 1e-6 m: the leg
+    /// IK reproduces the straight legs) with the feet flat on the floor.
+    #[test]
+    fn planted_walk_starts_from_a_t_pose() {
+        let p = planted();
+        let rest = p.t_pose();
+        let rel = |pose: &Pose| -> Vec<Point3<f64>> {
+            let inv = pose.world_from_segment[PELVIS].inverse();
+            pose.joint_positions().iter().map(|q| inv * q).collect()
+        };
+        for t in [0.0, 0.7, 1.49] {
+            let pose = p.walk_pose(t, 1.5);
+            for (a, b) in rel(&pose).iter().zip(&rel(&rest)) {
+                assert!((a - b).norm() < 1e-6, "not a T-pose at {t}: {a} vs {b}");
+            }
+            assert!((pose.joint_position(L_ANKLE).z - ANKLE_FLAT_Z_M).abs() < 1e-9);
+        }
+        let s = p.stance_intervals(1.5, 5.0);
+        assert!(s[0].start_s.abs() < 1e-12 && s[1].start_s.abs() < 1e-12, "{s:?}");
+        assert!(s.iter().all(|x| x.end_s > x.start_s + 0.3));
     }
 
     #[test]

@@ -75,17 +75,26 @@ pub struct Stage {
     cameras: Vec<CameraModel>,
     tracker_segment: usize,
     period_ns: i64,
+    /// The active markers (`[sim.active-markers]`), when enabled.
+    active: Option<crate::active::ActiveMarkers>,
 }
 
 impl Stage {
     /// Build the stage; fails when the configuration is out of range ([`StageConfig::validate`]).
     pub fn new(config: StageConfig) -> Result<Stage, SimError> {
         config.validate()?;
-        let performer = Performer::new(config.marker_radius_m, config.walk_speed_m_s);
+        let performer = Performer::new(config.marker_radius_m, config.walk_speed_m_s).with_gait(config.gait);
         let cameras = camera::ring_cameras(&config);
         let tracker_segment = Performer::segment_index(&config.tracker.segment).unwrap_or(0);
         let period_ns = (1e9 / config.rate_hz).round() as i64;
-        Ok(Stage { config, performer, cameras, tracker_segment, period_ns })
+        let mut stage = Stage { config, performer, cameras, tracker_segment, period_ns, active: None };
+        stage.active = crate::active::ActiveMarkers::new(&stage.config.active_markers, &stage.marker_names())?;
+        Ok(stage)
+    }
+
+    /// The active markers (`[sim.active-markers]`), when enabled: which marker blinks which code.
+    pub fn active_markers(&self) -> Option<&crate::active::ActiveMarkers> {
+        self.active.as_ref()
     }
 
     /// The configuration.
@@ -240,7 +249,21 @@ impl Stage {
         let Some(clock) = self.camera_clock(camera) else {
             return SimCameraFrame { dropped: true, centroids: Vec::new(), truth: Vec::new() };
         };
-        self.render_scene(camera, frame, &self.scene_at_time(clock.frame_time_s(frame))).0
+        let t = clock.frame_time_s(frame);
+        let mut f = self.render_scene(camera, frame, &self.scene_at_time(t)).0;
+        self.add_flash(camera, t, &mut f);
+        f
+    }
+
+    /// A flash's blob ([`camera::flash_blob`]) appended to a frame that was not dropped.
+    fn add_flash(&self, camera: usize, t_mid: f64, frame: &mut SimCameraFrame) {
+        if frame.dropped || self.config.flash_at_s.is_empty() {
+            return;
+        }
+        if let Some(b) = self.cameras.get(camera).and_then(|m| camera::flash_blob(&self.config, m, t_mid)) {
+            frame.centroids.push(b);
+            frame.truth.push(None);
+        }
     }
 
     /// Marker centres at stage time `t`, s (world, m, [`Stage::marker_names`] order): the truth for any
@@ -252,7 +275,9 @@ impl Stage {
     /// Camera `camera`'s frame for tick `tick` (see [`crate::camera`] for the recipe). A camera index
     /// beyond the ring gives a dropped frame.
     pub fn render(&self, camera: usize, tick: u64) -> SimCameraFrame {
-        self.render_scene(camera, tick, &self.scene(tick)).0
+        let mut f = self.render_scene(camera, tick, &self.scene(tick)).0;
+        self.add_flash(camera, self.tick_time_s(tick), &mut f);
+        f
     }
 
     /// Camera `camera`'s frame for tick `tick` and every marker's status in it.
@@ -262,7 +287,13 @@ impl Stage {
 
     fn render_scene(&self, camera: usize, tick: u64, scene: &Scene) -> (SimCameraFrame, Vec<MarkerStatus>) {
         match self.cameras.get(camera) {
-            Some(model) => camera::render(&self.config, camera, model, tick, scene),
+            Some(model) => match &self.active {
+                None => camera::render(&self.config, camera, model, tick, scene),
+                Some(a) => {
+                    let lit = a.lit_mask(scene.markers.len(), tick);
+                    camera::render_lit(&self.config, camera, model, tick, scene, Some(&lit))
+                }
+            },
             None => (
                 SimCameraFrame { dropped: true, centroids: Vec::new(), truth: Vec::new() },
                 vec![MarkerStatus::Dropped; scene.markers.len()],

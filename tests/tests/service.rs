@@ -631,6 +631,11 @@ fn metrics_endpoint_counts_what_the_stage_produces() {
     // Every frame set has cam0's sample (nothing dropped): one frame per cam0 sample.
     assert!((frames - cam0).abs() <= 3.0, "{frames} frames, {cam0} cam0 samples");
     assert!(sample(&text, "mocapd_pipeline_latency_seconds_bucket{le=\"0.01\"}") >= 0.5 * count);
+    // The processing histogram: one observation per frame, as the pipeline's; processing alone is
+    // under the 8.3 ms frame period for most frames, or the daemon could not keep up at 120 Hz.
+    let processed = sample(&text, "mocapd_processing_seconds_count");
+    assert!((processed - count).abs() <= 2.0, "{processed} processed, {count} reconstructed");
+    assert!(sample(&text, "mocapd_processing_seconds_bucket{le=\"0.01\"}") >= 0.9 * processed);
     if let Some(py) = mocap_tests::reference_python("prometheus_client") {
         let script = "import sys\nfrom prometheus_client.parser import text_string_to_metric_families as p\n\
                       print(sum(len(f.samples) for f in p(sys.stdin.read())))";

@@ -29,6 +29,20 @@
 //! A ghost (rays of two different markers crossing by chance) has the support of chance alone, so
 //! real markers seen by three or more cameras are accepted first and take its points. A ghost next to
 //! a real marker can borrow that marker's support, but loses it when solved, and is re-queued.
+//!
+//! # Seeding from the tracks ([`Reconstructor::reconstruct_seeded`])
+//!
+//! Live, the tracker knows where each marker will be (predict, project, match, as the commercial
+//! systems do). Before stage 2, each seed (a track's predicted position) gathers the nearest unused
+//! point within `2 x max_reprojection_px` of its projection in every camera, and is solved exactly
+//! as a candidate is (triangulation, Gauss-Newton, shedding, re-association). It is accepted with at
+//! least [`SEED_MIN_RAYS`] rays, so a ghost track cannot keep itself alive on two crossing rays. Seeds
+//! within [`SEED_ISOLATION_M`] of another seed, and seeds that would take a 2D point within reach of
+//! another seed's projection (two markers on one line of sight of a camera; a marker occluded in a
+//! camera where a neighbour's point lies near its projection), are left to the full search: there
+//! the nearest point to one prediction may be the other marker's, and the global ranking decides
+//! better than the order of the seeds. Stages 2 to 4 then run on the points no seed took, so a frame whose markers are all
+//! tracked costs one small solve per marker instead of the pair search over every camera pair.
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
@@ -50,6 +64,14 @@ const CELL_PX: f64 = 32.0;
 /// Most valid 2D points per frame (all cameras): observations and candidates index them with `u32`.
 const MAX_OBSERVATIONS: usize = u32::MAX as usize;
 
+/// Fewest rays a seeded point needs (see the module documentation): two rays near a prediction could
+/// be two other markers' rays crossing there, three cannot by chance.
+pub const SEED_MIN_RAYS: usize = 3;
+
+/// Seeds closer than this to another seed, metres, are left to the full search (markers passing
+/// close: crossing hands, a marker next to its neighbour on a finger).
+pub const SEED_ISOLATION_M: f64 = 0.03;
+
 /// Tuning of [`Reconstructor`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
@@ -64,11 +86,20 @@ pub struct ReconstructionParams {
     pub min_cameras: usize,
     /// Points must lie at least this far in front of every contributing camera, metres.
     pub min_depth_m: f64,
+    /// Use the seeds [`Reconstructor::reconstruct_seeded`] is given (the live pipeline passes its
+    /// tracks' predictions); `false` ignores them, so every frame runs the full search.
+    pub seed_from_tracks: bool,
 }
 
 impl Default for ReconstructionParams {
     fn default() -> Self {
-        Self { max_ray_distance_m: 0.008, max_reprojection_px: 1.5, min_cameras: 2, min_depth_m: 0.1 }
+        Self {
+            max_ray_distance_m: 0.008,
+            max_reprojection_px: 1.5,
+            min_cameras: 2,
+            min_depth_m: 0.1,
+            seed_from_tracks: true,
+        }
     }
 }
 
@@ -81,6 +112,8 @@ pub struct Point3D {
     pub residual_px: f64,
     /// Bit `c` set = camera `c` contributed (cameras 64 and above appear only in `observations`).
     pub camera_mask: u64,
+    /// Index of the seed ([`Reconstructor::reconstruct_seeded`]) the point grew from, if any.
+    pub seed: Option<u32>,
     /// The contributing 2D points as `(camera index, index in that camera's input list)`, in camera
     /// order.
     pub observations: Vec<(u16, u32)>,
@@ -102,6 +135,10 @@ pub struct FrameStats {
     pub unused_2d: usize,
     /// 2D points ignored: non-finite, outside the image, or of a camera the reconstructor lacks.
     pub invalid_2d: usize,
+    /// Points accepted from seeds (included in `accepted`).
+    pub seeded: usize,
+    /// Seeds not used: too close to another seed, not finite, or too few rays near them.
+    pub seeds_unused: usize,
 }
 
 /// Per-camera constants of the hot loops.
@@ -241,6 +278,12 @@ pub struct Reconstructor {
     accepted_members: Vec<usize>,
     /// See `accepted_members`.
     accepted_ranges: Vec<(usize, usize)>,
+    /// Scratch of `accept_seeds`: `(x, seed index)` of the finite seeds, sorted.
+    seed_order: Vec<(f64, u32)>,
+    /// Scratch of `accept_seeds`: whether a seed is isolated.
+    seed_isolated: Vec<bool>,
+    /// Scratch of `accept_seeds`: per observation, how many isolated seeds have it within reach.
+    claims: Vec<u16>,
 }
 
 impl Reconstructor {
@@ -270,6 +313,9 @@ impl Reconstructor {
             errors: Vec::new(),
             accepted_members: Vec::new(),
             accepted_ranges: Vec::new(),
+            seed_order: Vec::new(),
+            seed_isolated: Vec::new(),
+            claims: Vec::new(),
         }
     }
 
@@ -289,13 +335,31 @@ impl Reconstructor {
     /// ignored and counted in [`FrameStats::invalid_2d`]. Each 2D point contributes to at most one
     /// 3D point.
     pub fn reconstruct(&mut self, points2d: &[Vec<Point2<f64>>]) -> (Vec<Point3D>, FrameStats) {
+        self.reconstruct_seeded(points2d, &[])
+    }
+
+    /// As [`Reconstructor::reconstruct`], seeded: each seed (a predicted marker position, world
+    /// metres; the live pipeline passes its tracks' predictions) first takes the points near its
+    /// projections (see the module documentation), and the full search runs on the rest. Ignored
+    /// when [`ReconstructionParams::seed_from_tracks`] is off. The points grown from seeds come first,
+    /// in seed order, with [`Point3D::seed`] set.
+    pub fn reconstruct_seeded(
+        &mut self,
+        points2d: &[Vec<Point2<f64>>],
+        seeds: &[Point3<f64>],
+    ) -> (Vec<Point3D>, FrameStats) {
         let mut stats = FrameStats::default();
         self.collect_observations(points2d, &mut stats);
+        self.accepted_members.clear();
+        self.accepted_ranges.clear();
+        let mut points = Vec::new();
+        if self.params.seed_from_tracks {
+            self.accept_seeds(seeds, &mut points, &mut stats);
+        }
         self.generate_candidates();
         stats.candidates = self.candidates.len();
         self.score_candidates();
         self.candidates.sort_unstable_by_key(Candidate::rank);
-        let mut points = Vec::new();
         self.accept(&mut points, &mut stats);
         stats.accepted = points.len();
         stats.unused_2d = self.used.iter().filter(|used| !**used).count();
@@ -358,7 +422,85 @@ impl Reconstructor {
         self.used.resize(self.observations.len(), false);
     }
 
-    /// Stage 2: two-view candidates of every camera pair.
+    /// Before stage 2: the seeds take their points (see the module documentation).
+    fn accept_seeds(&mut self, seeds: &[Point3<f64>], points: &mut Vec<Point3D>, stats: &mut FrameStats) {
+        if seeds.is_empty() || self.observations.is_empty() {
+            stats.seeds_unused += seeds.len();
+            return;
+        }
+        // Isolation: sweep the seeds in x order.
+        self.seed_order.clear();
+        self.seed_isolated.clear();
+        self.seed_isolated.resize(seeds.len(), false);
+        for (i, s) in seeds.iter().enumerate() {
+            if s.coords.iter().all(|v| v.is_finite()) {
+                if let Ok(i) = u32::try_from(i) {
+                    self.seed_order.push((s.x, i));
+                    self.seed_isolated[i as usize] = true;
+                }
+            }
+        }
+        self.seed_order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let r2 = SEED_ISOLATION_M * SEED_ISOLATION_M;
+        for (k, &(x, i)) in self.seed_order.iter().enumerate() {
+            for &(xj, j) in &self.seed_order[k + 1..] {
+                if xj - x > SEED_ISOLATION_M {
+                    break;
+                }
+                if (seeds[i as usize] - seeds[j as usize]).norm_squared() < r2 {
+                    self.seed_isolated[i as usize] = false;
+                    self.seed_isolated[j as usize] = false;
+                }
+            }
+        }
+        let gate_px = self.params.max_reprojection_px;
+        let (radius, r2) = (2.0 * gate_px, 4.0 * gate_px * gate_px);
+        // Claims: every observation within the gather radius of an isolated seed's projection.
+        self.claims.clear();
+        self.claims.resize(self.observations.len(), 0);
+        for (i, seed) in seeds.iter().enumerate() {
+            if !self.seed_isolated[i] {
+                continue;
+            }
+            for c in 0..self.cameras.len() {
+                let Some(pixel) = self.project_visible(c, seed) else { continue };
+                let grid = &self.cell_start[self.grid_offset[c]..self.grid_offset[c + 1]];
+                let (observations, claims) = (&self.observations, &mut self.claims);
+                for_each_near(grid, &self.cache[c], &self.cameras[c], &pixel, radius, |index| {
+                    if (observations[index].pixel - pixel).norm_squared() <= r2 {
+                        claims[index] = claims[index].saturating_add(1);
+                    }
+                    false
+                });
+            }
+        }
+        let min_rays = SEED_MIN_RAYS.max(self.params.min_cameras);
+        for (i, seed) in seeds.iter().enumerate() {
+            if !self.seed_isolated[i] {
+                stats.seeds_unused += 1;
+                continue;
+            }
+            self.members.clear();
+            let gathered = self.gather(seed, radius);
+            if gathered < min_rays || self.members.iter().any(|&m| self.claims[m] > 1) {
+                stats.seeds_unused += 1;
+                continue;
+            }
+            match self.fit_gathered().filter(|_| self.members.len() >= min_rays) {
+                Some((position, residual_px)) => {
+                    let mut point = self.commit(position, residual_px);
+                    point.seed = u32::try_from(i).ok();
+                    points.push(point);
+                    let end = self.accepted_members.len();
+                    self.accepted_ranges.push((end - self.members.len(), end));
+                    stats.seeded += 1;
+                }
+                None => stats.seeds_unused += 1,
+            }
+        }
+    }
+
+    /// Stage 2: two-view candidates of every camera pair, from the points no seed took.
     fn generate_candidates(&mut self) {
         self.candidates.clear();
         let (gate, min_depth) = (self.params.max_ray_distance_m, self.params.min_depth_m);
@@ -369,12 +511,19 @@ impl Reconstructor {
                 let w0 = self.cache[ca].center - self.cache[cb].center;
                 let list_b = &self.observations[self.camera_start[cb]..self.camera_start[cb + 1]];
                 for ia in self.camera_start[ca]..self.camera_start[ca + 1] {
+                    if self.used[ia] {
+                        continue;
+                    }
                     let ray_a = &self.observations[ia].ray;
                     let da = ray_a.direction.into_inner();
                     // Prefilter on the line distance |w0 . (da x db)| / |da x db| without division:
                     // w0 . (da x db) = (w0 x da) . db and |da x db|^2 = 1 - (da . db)^2.
                     let u = w0.cross(&da);
-                    for (k, ob) in list_b.iter().enumerate() {
+                    let used_b = &self.used[self.camera_start[cb]..self.camera_start[cb + 1]];
+                    for (k, (ob, &used)) in list_b.iter().zip(used_b).enumerate() {
+                        if used {
+                            continue;
+                        }
                         let db = ob.ray.direction.into_inner();
                         let (t, cos) = (u.dot(&db), da.dot(&db));
                         if t * t > gate2 * (1.0 - cos * cos) {
@@ -423,6 +572,7 @@ impl Reconstructor {
                 // A NaN pixel fails the image-bounds test inside `any_within`.
                 if any_within(
                     &self.observations,
+                    &self.used,
                     &self.cell_start[self.grid_offset[c]..self.grid_offset[c + 1]],
                     cache,
                     camera,
@@ -443,8 +593,6 @@ impl Reconstructor {
     /// actual support, so the candidates it would have robbed go first. Before the first unsupported
     /// (two-view) candidate, the points accepted so far grow by the unused points that fit them.
     fn accept(&mut self, points: &mut Vec<Point3D>, stats: &mut FrameStats) {
-        self.accepted_members.clear();
-        self.accepted_ranges.clear();
         self.deferred.clear();
         let mut next = 0;
         let mut grown = false;
@@ -494,6 +642,12 @@ impl Reconstructor {
         self.members.push(candidate.a as usize);
         self.members.push(candidate.b as usize);
         self.gather(&candidate.position, 2.0 * gate_px);
+        self.fit_gathered()
+    }
+
+    /// Fit the gathered `members` (shedding outliers), then re-associate at the refined point; see
+    /// [`Reconstructor::solve`].
+    fn fit_gathered(&mut self) -> Option<(Point3<f64>, f64)> {
         let first = self.fit_members(true)?;
         // Gathering at the two-view midpoint can pick a neighbouring marker's point over the right one
         // (or miss a camera); the refined point tells them apart. Keep the new fit unless it lost rays.
@@ -598,7 +752,7 @@ impl Reconstructor {
             camera_mask |= 1u64.checked_shl(u32::from(o.camera)).unwrap_or(0);
             observations.push((o.camera, o.index));
         }
-        Point3D { position, residual_px, camera_mask, observations }
+        Point3D { position, residual_px, camera_mask, seed: None, observations }
     }
 
     /// Add to `members` the nearest unused point within `radius_px` of `position`'s projection in
@@ -701,10 +855,11 @@ fn for_each_near(
     false
 }
 
-/// Whether any of `observations` in the cells of `grid` lies within `radius_px` of `pixel`.
+/// Whether any unused one of `observations` in the cells of `grid` lies within `radius_px` of `pixel`.
 #[inline]
 fn any_within(
     observations: &[Observation],
+    used: &[bool],
     grid: &[u32],
     cache: &CameraCache,
     camera: &CameraModel,
@@ -713,7 +868,7 @@ fn any_within(
 ) -> bool {
     let r2 = radius_px * radius_px;
     for_each_near(grid, cache, camera, pixel, radius_px, |index| {
-        (observations[index].pixel - pixel).norm_squared() <= r2
+        !used[index] && (observations[index].pixel - pixel).norm_squared() <= r2
     })
 }
 
@@ -838,7 +993,17 @@ mod tests {
     }
 
     fn score_frame(frame: &Frame, cams: &[CameraModel], rec: &mut Reconstructor, t: &mut StageTotals) {
-        let (points, stats) = rec.reconstruct(&frame.points2d);
+        score_seeded(frame, cams, rec, &[], t);
+    }
+
+    fn score_seeded(
+        frame: &Frame,
+        cams: &[CameraModel],
+        rec: &mut Reconstructor,
+        seeds: &[Point3<f64>],
+        t: &mut StageTotals,
+    ) -> (Vec<Point3D>, FrameStats) {
+        let (points, stats) = rec.reconstruct_seeded(&frame.points2d, seeds);
         // (a) each 2D point used at most once; bookkeeping consistent.
         let mut used = HashSet::new();
         for p in &points {
@@ -885,6 +1050,7 @@ mod tests {
             }
         }
         t.total += points.len();
+        (points, stats)
     }
 
     /// The main synthetic-stage test: 200 frames of 45 markers (visibility per marker and camera
@@ -937,6 +1103,82 @@ mod tests {
         }
         assert!(t2.ghosts as f64 <= 0.015 * t2.total as f64, "{t2:?}");
         assert!(t3.ghosts as f64 <= 0.001 * t3.total as f64, "{t3:?}");
+    }
+
+    /// Seeded from the tracks: the synthetic stage of [`synthetic_stage_200_frames`], with a seed at
+    /// every marker (its true position plus 2 mm of Gaussian error per axis, about what a g-h-k
+    /// prediction misses by at 120 Hz) and 5 seeds at random places with no marker. The output must
+    /// meet the same bounds as the full search ((a) to (d)). The seeds must take at least 88 % of the
+    /// markers 4 cm from any other and seen by >= 4 cameras (measured 91.2 %: 45 markers in a 1.2 m
+    /// cube often put another marker's point within reach of a projection in some camera, and such a
+    /// seed is left to the full search). No seeded point may lie 10 mm or more from every marker (the
+    /// ghost threshold of the stage tests), at most 0.2 % 5-10 mm (measured 1 in 7177). With the seeds turned off in the params, the same
+    /// frames give exactly the unseeded output.
+    #[test]
+    fn seeded_from_predictions() {
+        let cams = ring_cameras(8);
+        let mut seeded = Reconstructor::new(cams.clone(), ReconstructionParams::default());
+        let off = ReconstructionParams { seed_from_tracks: false, ..Default::default() };
+        let mut ignored = Reconstructor::new(cams.clone(), off);
+        let mut plain = Reconstructor::new(cams.clone(), ReconstructionParams::default());
+        let mut rng = Pcg64::seed_from_u64(31);
+        let err = Normal::new(0.0, 0.002).unwrap();
+        let mut t = StageTotals::default();
+        let (mut wanted, mut taken, mut seeded_points, mut off_5mm) = (0usize, 0usize, 0usize, 0usize);
+        for _ in 0..200 {
+            let frame = synth_frame(&mut rng, &cams, 45, (0.3, 0.95), 3);
+            let mut seeds: Vec<Point3<f64>> = frame
+                .markers
+                .iter()
+                .map(|m| m + Vector3::new(err.sample(&mut rng), err.sample(&mut rng), err.sample(&mut rng)))
+                .collect();
+            for _ in 0..5 {
+                seeds.push(Point3::new(rng.gen_range(-2.0..2.0), rng.gen_range(-2.0..2.0), rng.gen_range(0.0..2.0)));
+            }
+            let (points, stats) = score_seeded(&frame, &cams, &mut seeded, &seeds, &mut t);
+            assert_eq!(stats.seeded + stats.seeds_unused, seeds.len());
+            for p in points.iter().filter(|p| p.seed.is_some()) {
+                seeded_points += 1;
+                let (_, d) = nearest_marker(&frame.markers, &p.position);
+                // 10 mm: the stage tests' ghost threshold; 5-10 mm happens on poor 3-ray geometry.
+                assert!(
+                    d < 0.010,
+                    "a seeded point {d} m from every marker: seed {:?} of {} markers, {} rays, residual {} px, seen_by {:?}",
+                    p.seed,
+                    frame.markers.len(),
+                    p.observations.len(),
+                    p.residual_px,
+                    p.seed.and_then(|s| frame.seen_by.get(s as usize))
+                );
+                off_5mm += usize::from(d >= 0.005);
+            }
+            for (k, m) in frame.markers.iter().enumerate() {
+                let isolated = frame.markers.iter().all(|o| o == m || (o - m).norm() >= SEED_ISOLATION_M + 0.01);
+                if isolated && frame.seen_by[k] >= 4 {
+                    wanted += 1;
+                    taken += usize::from(points.iter().any(|p| p.seed == Some(k as u32)));
+                }
+            }
+            let (a, _) = ignored.reconstruct_seeded(&frame.points2d, &seeds);
+            let (b, _) = plain.reconstruct(&frame.points2d);
+            assert_eq!(a, b, "seeds given but turned off");
+        }
+        let recall3 = t.found3 as f64 / t.wanted3 as f64;
+        let rms_mm = (t.sum_sq / t.matched as f64).sqrt() * 1e3;
+        let crb_mm = (t.sum_crb / t.matched as f64).sqrt() * 1e3;
+        let take = taken as f64 / wanted as f64;
+        println!(
+            "seeded: recall >=3 cams {recall3:.4}; 3D RMS {rms_mm:.3} mm (Cramer-Rao {crb_mm:.3} mm); ghosts {} of {}; \
+             isolated 4+-camera markers taken by their seed {take:.4} ({taken}/{wanted}); {seeded_points} seeded points, \
+             {off_5mm} of them 5-10 mm from the marker",
+            t.ghosts, t.total
+        );
+        assert!(recall3 >= 0.97, "recall {recall3}");
+        assert!(rms_mm < 1.25 * crb_mm && rms_mm < 2.0, "3D RMS {rms_mm} mm vs Cramer-Rao {crb_mm} mm");
+        assert!(t.ghosts_stealing as f64 <= 0.0005 * t.total as f64, "{t:?}");
+        assert!(t.ghosts as f64 <= 0.015 * t.total as f64, "{t:?}");
+        assert!(take >= 0.88, "seeds took {take} of the isolated markers");
+        assert!(off_5mm as f64 <= 0.002 * seeded_points as f64, "{off_5mm} seeded points 5-10 mm off");
     }
 
     /// A ghost by construction: marker M1 lies on camera 0's ray through G = (0, 0, 1), marker M2 on

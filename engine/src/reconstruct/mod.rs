@@ -5,9 +5,12 @@
 //! - [`correspond`]: which 2D points across cameras see the same marker ([`Reconstructor`]).
 //! - [`resample`]: free-running cameras: 2D points resampled to a common frame clock, offsets from
 //!   cross-correlated image speeds.
+//! - [`sync`]: free-running cameras' time offsets estimated from the images (epipolar residual of
+//!   2D trajectories, a flash, cross-correlated speeds).
 
 pub mod correspond;
 pub mod resample;
+pub mod sync;
 pub mod triangulate;
 
 pub use correspond::{FrameStats, Point3D, ReconstructionParams, Reconstructor};

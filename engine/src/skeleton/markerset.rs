@@ -32,6 +32,7 @@
 //! segment = "l_hip"                     # the joint whose segment carries it
 //! weight = 1.0                          # IK weight (> 0), optional, default 1
 //! template = [0.0, 0.169, 0.5]          # marker centre in the T-pose body frame, m
+//! stand-in = "SACR"                     # optional: a file label read when the file lacks this one
 //! ```
 //!
 //! The T-pose body frame: **x forward, y to the performer's left, z up**, metres, origin on the floor
@@ -115,6 +116,11 @@ pub struct MarkerSpec {
     pub weight: f64,
     /// Marker centre in the T-pose body frame, m.
     pub template_m: [f64; 3],
+    /// A file label that stands in for this marker when the file has no label of its own
+    /// ([`MarkerSet::match_labels`]): Plug-in Gait's single sacrum marker `SACR` for both `LPSI` and
+    /// `RPSI`. Every marker that names the same stand-in reads the same point, so it must lie at their
+    /// mean (SACR at the PSIS midpoint).
+    pub stand_in: Option<String>,
 }
 
 /// One joint of a [`MarkerSet`].
@@ -470,12 +476,15 @@ struct MarkerRepr {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     weight: Option<f64>,
     template: [f64; 3],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    stand_in: Option<String>,
 }
 
 const SIM_41: &str = include_str!("../../markersets/mocapd-sim-41.toml");
 const PIG_39: &str = include_str!("../../markersets/plug-in-gait-39.toml");
 const SEED_14: &str = include_str!("../../markersets/seed-14.toml");
-const BUILTIN_NAMES: [&str; 3] = ["mocapd-sim-41", "plug-in-gait-39", "seed-14"];
+const PIG_LOWER_16: &str = include_str!("../../markersets/plug-in-gait-lower-16.toml");
+const BUILTIN_NAMES: [&str; 4] = ["mocapd-sim-41", "plug-in-gait-39", "seed-14", "plug-in-gait-lower-16"];
 
 /// Line (1-based) of the first line of `text` containing `needle`, 0 if none.
 fn line_of(text: &str, needle: &str) -> usize {
@@ -558,11 +567,21 @@ impl MarkerSet {
             if !finite3(&m.template) {
                 return Err(cx.err(&needle, format!("marker `{}` has a non-finite template", m.name), "give metres"));
             }
+            if let Some(si) = &m.stand_in {
+                if si.trim().is_empty() || repr.marker.iter().any(|o| o.name == *si) {
+                    return Err(cx.err(
+                        &needle,
+                        format!("marker `{}` has stand-in `{si}`, which is empty or a marker of the set", m.name),
+                        "name a label the set does not have (e.g. \"SACR\" for LPSI and RPSI)",
+                    ));
+                }
+            }
             markers.push(MarkerSpec {
                 name: m.name.clone(),
                 segment: m.segment.clone(),
                 weight,
                 template_m: m.template,
+                stand_in: m.stand_in.clone(),
             });
         }
         // Joints.
@@ -772,6 +791,7 @@ impl MarkerSet {
                     segment: m.segment.clone(),
                     weight: Some(m.weight),
                     template: m.template_m,
+                    stand_in: m.stand_in.clone(),
                 })
                 .collect(),
         };
@@ -784,6 +804,7 @@ impl MarkerSet {
             "mocapd-sim-41" => SIM_41,
             "plug-in-gait-39" => PIG_39,
             "seed-14" => SEED_14,
+            "plug-in-gait-lower-16" => PIG_LOWER_16,
             _ => return None,
         };
         MarkerSet::parse(text).ok()
@@ -800,6 +821,7 @@ impl MarkerSet {
             "mocapd-sim-41" => Some(SIM_41),
             "plug-in-gait-39" => Some(PIG_39),
             "seed-14" => Some(SEED_14),
+            "plug-in-gait-lower-16" => Some(PIG_LOWER_16),
             _ => None,
         }
     }
@@ -829,8 +851,33 @@ impl MarkerSet {
         }
     }
 
+    /// This set without the markers at `indices` (a file that lacks them, e.g. a lower-body walk without
+    /// heel markers), or `None` when a joint's centre method or the body frame reads one of them.
+    pub fn without_markers(&self, indices: &[usize]) -> Option<MarkerSet> {
+        let names: BTreeSet<&str> =
+            indices.iter().filter_map(|&i| self.markers.get(i)).map(|m| m.name.as_str()).collect();
+        let read = self.joints.iter().flat_map(|j| j.centre.points()).any(|p| match p {
+            PointRef::Marker(n) => names.contains(n.as_str()),
+            PointRef::Joint(_) => false,
+        });
+        if read || self.body_frame.iter().any(|n| names.contains(n.as_str())) {
+            return None;
+        }
+        let mut out = self.clone();
+        out.markers.retain(|m| !names.contains(m.name.as_str()));
+        Some(out)
+    }
+
     /// Map the labels of a file (C3D point labels, possibly prefixed `Subject:`) to this set's
-    /// markers: for each set marker, the index of the label that names it, if any.
+    /// markers: for each set marker, the index of the label that names it, if any; else that of its
+    /// [`MarkerSpec::stand_in`] label (exact case first, then any case, both times).
+    ///
+    /// A stand-in read by several markers gives each of them the same point. For Plug-in Gait's SACR
+    /// (at the midpoint of the two PSIS) standing in for LPSI and RPSI, that is exact for everything the
+    /// skeleton does with them: a mean of the markers (cluster centres, the hip regression's posterior
+    /// point) gets (LASI + RASI + 2 SACR) / 4, the same as with both PSIS; a least-squares fit of
+    /// templates (body frame, cluster rotation, IK) gets the midpoint with weight 2, as
+    /// `|a - s|^2 + |b - s|^2 = 2 |(a + b) / 2 - s|^2 + |a - b|^2 / 2` and the last term does not move.
     pub fn match_labels<S: AsRef<str>>(&self, labels: &[S]) -> Vec<Option<usize>> {
         let stripped: Vec<&str> = labels
             .iter()
@@ -839,15 +886,13 @@ impl MarkerSet {
                 l.rsplit_once(':').map_or(l, |(_, n)| n)
             })
             .collect();
-        self.markers
-            .iter()
-            .map(|m| {
-                stripped
-                    .iter()
-                    .position(|l| *l == m.name)
-                    .or_else(|| stripped.iter().position(|l| l.eq_ignore_ascii_case(&m.name)))
-            })
-            .collect()
+        let find = |name: &str| {
+            stripped
+                .iter()
+                .position(|l| *l == name)
+                .or_else(|| stripped.iter().position(|l| l.eq_ignore_ascii_case(name)))
+        };
+        self.markers.iter().map(|m| find(&m.name).or_else(|| m.stand_in.as_deref().and_then(find))).collect()
     }
 }
 
@@ -1396,5 +1441,32 @@ template = [0.0, 0.1, 0.5]
         let set = MarkerSet::parse(BASE).unwrap();
         let m = set.match_labels(&["A22:K", "A22:A", "x", "c"]);
         assert_eq!(m, vec![Some(1), None, Some(3), Some(0)]);
+    }
+
+    /// Plug-in Gait's SACR stands in for LPSI and RPSI when a file has neither (the labels of the
+    /// lower-body file sample03_gait-pig.c3d), never when it has its own; a stand-in that is a marker
+    /// of the set is refused; the stand-in survives `to_toml`.
+    #[test]
+    fn sacrum_stands_in_for_both_psis() {
+        let set = MarkerSet::builtin("plug-in-gait-39").unwrap();
+        let (l, r, ls) =
+            (set.marker_index("LPSI").unwrap(), set.marker_index("RPSI").unwrap(), set.marker_index("LASI").unwrap());
+        let lower = ["A22:RKNE", "A22:LASI", "A22:RASI", "A22:sacr", "A22:LTOE"];
+        let m = set.match_labels(&lower);
+        assert_eq!((m[l], m[r], m[ls]), (Some(3), Some(3), Some(1)));
+        let full = ["LPSI", "SACR", "RPSI", "LASI"];
+        let m = set.match_labels(&full);
+        assert_eq!((m[l], m[r], m[ls]), (Some(0), Some(2), Some(3)));
+        assert_eq!(MarkerSet::parse(&set.to_toml()).unwrap(), set);
+        // Lower body without heels: the heels can go (no method reads them), the ASIS cannot.
+        let lower = MarkerSet::builtin("plug-in-gait-lower-16").unwrap();
+        let heels = [lower.marker_index("LHEE").unwrap(), lower.marker_index("RHEE").unwrap()];
+        let without = lower.without_markers(&heels).unwrap();
+        assert_eq!(without.markers.len(), 14);
+        assert!(without.marker_index("LHEE").is_none() && without.marker_index("LTOE").is_some());
+        assert!(lower.without_markers(&[lower.marker_index("LASI").unwrap()]).is_none());
+        let bad = set.to_toml().replacen("stand-in = \"SACR\"", "stand-in = \"LASI\"", 1);
+        let e = MarkerSet::parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("stand-in"), "{e}");
     }
 }

@@ -52,6 +52,7 @@
 //! to it). Ambiguous pairs are returned per frame ([`TrackUpdate::ambiguous`]) and counted, so the
 //! labeller and the statistics can see where an identity may have been exchanged.
 
+pub mod active;
 pub mod assign;
 pub mod label;
 pub mod rigid;
@@ -304,6 +305,19 @@ impl Tracker {
         let t = self.tracks.iter().find(|t| t.id == id)?;
         let elapsed = frame.saturating_sub(t.last_frame).max(1);
         Some((self.prediction(t, elapsed), self.gate(t, elapsed)))
+    }
+
+    /// Append to `out` the predicted positions at `frame` of the confirmed tracks matched in the frame
+    /// before it (the seeds of [`crate::reconstruct::Reconstructor::reconstruct_seeded`]), in track
+    /// order.
+    pub fn live_predictions(&self, frame: u64, out: &mut Vec<Point3<f64>>) {
+        let confirm = self.params.confirm_frames.max(1);
+        out.extend(
+            self.tracks
+                .iter()
+                .filter(|t| t.hits >= confirm && t.last_frame.checked_add(1) == Some(frame))
+                .map(|t| self.prediction(t, 1)),
+        );
     }
 
     fn prediction(&self, t: &Track, elapsed: u64) -> Point3<f64> {
