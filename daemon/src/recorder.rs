@@ -132,6 +132,12 @@ impl ActiveTake {
     }
 }
 
+/// Most samples of devices the take does not list yet that the recorder holds. A device that joins
+/// mid-take (a camera added by a reload) starts streaming on the bus while the supervisor's report
+/// that adds it to the take travels on another channel, so its first samples can arrive first; they
+/// wait here and are written once the device is added.
+const MAX_EARLY_SAMPLES: usize = 4096;
+
 fn recorder_loop(
     mut writer: TakeWriter,
     rx: mpsc::Receiver<RecMsg>,
@@ -141,6 +147,7 @@ fn recorder_loop(
 ) -> Result<PathBuf, String> {
     let mut next_flush = Instant::now() + flush;
     let dir = writer.dir().to_path_buf();
+    let mut early: Vec<Sample> = Vec::new();
     let fail = |writer: TakeWriter, why: String| -> Result<PathBuf, String> {
         tracing::error!("recording stopped: {why}; acquisition continues, the take keeps what was written");
         *progress.error.lock().unwrap_or_else(PoisonError::into_inner) = Some(why.clone());
@@ -155,9 +162,18 @@ fn recorder_loop(
         match rx.recv_timeout(wait) {
             Ok(msg) => {
                 let r = match &msg {
+                    RecMsg::Sample(s) if !writer.lists_device(s.device.0) && early.len() < MAX_EARLY_SAMPLES => {
+                        early.push(s.clone());
+                        Ok(())
+                    }
                     RecMsg::Sample(s) => writer.write_sample(s),
                     RecMsg::Frame(f) => writer.write_frame(f),
-                    RecMsg::AddDevice(d) => writer.add_device(d.clone()),
+                    RecMsg::AddDevice(d) => writer.add_device(d.clone()).and_then(|()| {
+                        let (now, wait): (Vec<Sample>, Vec<Sample>) =
+                            early.drain(..).partition(|s| s.device.0 == d.index);
+                        early = wait;
+                        now.iter().try_for_each(|s| writer.write_sample(s))
+                    }),
                     RecMsg::Lost { device, index, at, reason } => {
                         writer.device_lost(device, *index, *at, reason);
                         Ok(())
@@ -172,7 +188,15 @@ fn recorder_loop(
                 }
             }
             Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                if !early.is_empty() {
+                    tracing::warn!(
+                        samples = early.len(),
+                        "samples of devices that never joined the take were not recorded"
+                    );
+                }
+                break;
+            }
         }
         if Instant::now() >= next_flush {
             if let Err(e) = writer.flush() {

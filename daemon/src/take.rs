@@ -422,6 +422,11 @@ impl TakeWriter {
         r.map_err(|e| self.mcap_err(e))
     }
 
+    /// Whether the take lists the device of bus index `index` (its samples can be written).
+    pub fn lists_device(&self, index: u16) -> bool {
+        self.device_channels.contains_key(&index)
+    }
+
     /// Append a raw sample.
     pub fn write_sample(&mut self, s: &Sample) -> Result<(), TakeError> {
         let Some(&ch) = self.device_channels.get(&s.device.0) else {
