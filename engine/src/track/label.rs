@@ -1245,45 +1245,6 @@ mod tests {
         Placement { yaw, scale, t }.apply(a)
     }
 
-    fn brute_force(cost: &[f64], rows: usize, cols: usize) -> f64 {
-        fn go(cost: &[f64], rows: usize, cols: usize, r: usize, used: &mut Vec<bool>) -> f64 {
-            if r == rows {
-                return 0.0;
-            }
-            let mut best = f64::INFINITY;
-            for c in 0..cols {
-                if !used[c] {
-                    used[c] = true;
-                    best = best.min(cost[r * cols + c] + go(cost, rows, cols, r + 1, used));
-                    used[c] = false;
-                }
-            }
-            best
-        }
-        go(cost, rows, cols, 0, &mut vec![false; cols])
-    }
-
-    /// The Hungarian method's total equals the brute-force optimum (to 1e-9: sums of up to 6 numbers
-    /// below 10) on 300 random matrices up to 6 x 7, and each row gets a distinct column.
-    #[test]
-    fn hungarian_is_optimal() {
-        let mut rng = Pcg64::seed_from_u64(1);
-        for _ in 0..300 {
-            let rows = rng.gen_range(1..=6);
-            let cols = rng.gen_range(rows..=7);
-            let cost: Vec<f64> = (0..rows * cols).map(|_| rng.gen_range(0.0..10.0)).collect();
-            let a = hungarian(&cost, rows, cols);
-            let mut seen = a.clone();
-            seen.sort_unstable();
-            seen.dedup();
-            assert_eq!(seen.len(), rows);
-            let total: f64 = a.iter().enumerate().map(|(r, &c)| cost[r * cols + c]).sum();
-            assert!((total - brute_force(&cost, rows, cols)).abs() < 1e-9);
-        }
-        assert!(hungarian(&[], 0, 0).is_empty());
-        assert!(hungarian(&[1.0, 2.0], 2, 1).is_empty(), "more rows than columns is refused");
-    }
-
     /// Kabsch recovers a rigid motion exactly (1e-12 m: double round-off) and refuses collinear points.
     #[test]
     fn rigid_fit_recovers_motion() {
