@@ -175,14 +175,22 @@ impl AcquisitionCore {
         }
     }
 
-    fn on_free_camera(&mut self, sample: &Sample, frame: &CentroidFrame, out: &mut Vec<Event>) {
+    /// `frame` without the centroids no image can have (NaN, infinite, outside the image), which are
+    /// counted: every frame a camera delivers is checked, whether or not it then joins a set.
+    fn valid_centroids(&mut self, frame: &CentroidFrame) -> CentroidFrame {
         let mut frame = frame.clone();
         let (w, h) = (f64::from(frame.width), f64::from(frame.height));
         let before = frame.centroids.len();
+        // Pixel centres are integers (OpenCV): the image spans -0.5 .. size - 0.5.
         frame.centroids.retain(|c| {
             c.x.is_finite() && c.y.is_finite() && c.x >= -0.5 && c.y >= -0.5 && c.x <= w - 0.5 && c.y <= h - 0.5
         });
         self.stats.invalid_centroids += (before - frame.centroids.len()) as u64;
+        frame
+    }
+
+    fn on_free_camera(&mut self, sample: &Sample, frame: &CentroidFrame, out: &mut Vec<Event>) {
+        let frame = self.valid_centroids(frame);
         let known = match self.freerun.as_mut() {
             Some(fr) => fr.on_frame(sample.device, sample.seq, sample.host_time, &frame, &mut self.freerun_out),
             None => false,
@@ -275,6 +283,7 @@ impl AcquisitionCore {
             self.stats.unassignable_samples += 1;
             return;
         };
+        let frame = self.valid_centroids(frame);
         if self.last_emitted.is_some_and(|last| tick <= last) {
             self.stats.late_samples += 1;
             return;
@@ -289,14 +298,6 @@ impl AcquisitionCore {
         if p.views[slot].is_none() {
             p.present += 1;
         }
-        let mut frame = frame.clone();
-        let (w, h) = (f64::from(frame.width), f64::from(frame.height));
-        let before = frame.centroids.len();
-        // Pixel centres are integers (OpenCV): the image spans -0.5 .. size - 0.5.
-        frame.centroids.retain(|c| {
-            c.x.is_finite() && c.y.is_finite() && c.x >= -0.5 && c.y >= -0.5 && c.x <= w - 0.5 && c.y <= h - 0.5
-        });
-        self.stats.invalid_centroids += (before - frame.centroids.len()) as u64;
         p.views[slot] = Some(View { device: sample.device, host_time: sample.host_time, frame });
         if p.present >= p.expected {
             self.emit_through(tick, out);
@@ -416,6 +417,31 @@ mod tests {
         core.on_sample(&s, &mut ev);
         assert_eq!(core.stats().late_samples, 1);
         assert_eq!(core.stats().camera_frames_missing, 1);
+    }
+
+    /// Impossible centroids are counted in every frame a camera delivers, also in one that comes too
+    /// late for its set (the faults test's counts under a pausing machine depend on it).
+    #[test]
+    fn invalid_centroids_are_counted_in_late_samples_too() {
+        let mut core = core3();
+        let mut ev = Vec::new();
+        let bad = |device, tick, t_ms| {
+            let mut s = cam(device, tick, t_ms);
+            if let Payload::Centroids(f) = &mut s.payload {
+                f.centroids.push(Centroid { x: f64::NAN, y: 2.0, area: 3.0 });
+                f.centroids.push(Centroid { x: 10.5, y: 2.0, area: 3.0 });
+            }
+            s
+        };
+        for s in [bad(0, 0, 0.0), cam(1, 0, 0.1), cam(2, 0, 0.2)] {
+            core.on_sample(&s, &mut ev);
+        }
+        assert_eq!(core.stats().invalid_centroids, 2);
+        let views = &sets(&ev)[0].views;
+        assert_eq!(views[0].as_ref().map(|v| v.frame.centroids.len()), Some(1));
+        core.on_sample(&bad(0, 0, 30.0), &mut ev);
+        assert_eq!(core.stats().late_samples, 1);
+        assert_eq!(core.stats().invalid_centroids, 4);
     }
 
     #[test]

@@ -85,7 +85,9 @@ pub fn sleep_until(deadline: HostTime) {
 /// until the window has emptied of old pairs. So a pair whose residual against the current fit is
 /// negative beyond [`CLOCK_STEP_NS`] (host earlier than predicted: no latency does that), or positive
 /// beyond it for [`CLOCK_STEP_RUN`] pairs in a row at a level residual (a host stall drains in a burst
-/// whose residuals fall by a period per pair; a step's stay level), starts the fit afresh from the pairs after the step; [`ClockMap::steps`] counts them.
+/// whose residuals fall by a period per pair; a step's stay level), starts the fit afresh from the
+/// pairs after the step; [`ClockMap::steps`] counts them. Pairs late beyond [`CLOCK_STEP_NS`] stay out
+/// of the fit until they prove a step, so a stall's backlog never bends it.
 #[derive(Debug, Clone)]
 pub struct ClockMap {
     window: VecDeque<(i64, i64)>,
@@ -93,10 +95,13 @@ pub struct ClockMap {
     refit_every: usize,
     since_fit: usize,
     fit: Option<ClockFit>,
-    /// Consecutive pairs off the fit by more than a step, and the range of their residuals.
+    /// Consecutive pairs late on the fit by more than a step.
     off_run: usize,
-    off_min: i64,
-    off_max: i64,
+    /// Those pairs (device, host, residual), kept out of the window until they prove a step or the
+    /// run ends.
+    held: Vec<(i64, i64, i64)>,
+    /// The drift of the last window long enough to show it ([`MIN_DRIFT_SPAN_NS`]); 0 before one.
+    drift_prior: f64,
     steps: u64,
     /// How far the mapping line was lowered below the least-squares line, ns (step detection measures
     /// residuals from the least-squares line, the middle of the read latency, as before the lowering).
@@ -105,6 +110,10 @@ pub struct ClockMap {
 
 /// A residual this large (50 ms) is a clock step, not transport latency.
 pub const CLOCK_STEP_NS: i64 = 50_000_000;
+
+/// Device time a window must span (1 s) before its drift is fitted; a shorter one keeps the drift
+/// fitted before.
+pub const MIN_DRIFT_SPAN_NS: i64 = 1_000_000_000;
 
 /// Consecutive late pairs beyond [`CLOCK_STEP_NS`] taken as a step rather than a host stall.
 pub const CLOCK_STEP_RUN: usize = 8;
@@ -132,8 +141,8 @@ impl ClockMap {
             since_fit: 0,
             fit: None,
             off_run: 0,
-            off_min: 0,
-            off_max: 0,
+            held: Vec::new(),
+            drift_prior: 0.0,
             steps: 0,
             lowered_ns: 0.0,
         }
@@ -148,34 +157,75 @@ impl ClockMap {
     pub fn observe(&mut self, device: DeviceTime, host: HostTime) {
         if let Some(pred) = self.to_host(device) {
             let r = host.0 - pred.0 - self.lowered_ns.round() as i64;
-            if r.abs() > CLOCK_STEP_NS {
-                if self.off_run == 0 {
-                    (self.off_min, self.off_max) = (r, r);
-                }
+            if r < -CLOCK_STEP_NS {
+                // Host earlier than the fit predicts: the device clock went back. The fit starts afresh
+                // from this pair.
+                self.held.clear();
+                self.window.clear();
+                self.off_run = 0;
+                self.restart_with(device.0, host.0);
+                return;
+            }
+            if r > CLOCK_STEP_NS {
+                // Late pairs are held aside, out of the fit: a host stall's backlog (every read late
+                // by up to the stall) would otherwise pull a young window's fit late, and the reads
+                // after the stall would then look like a step. A stall's backlog drains in a burst:
+                // the reads come faster than the device's pairs, so the residual falls. After a step
+                // the reads are paced by the device again and the residual stays level (within the
+                // read jitter). So the held pairs prove a step when the last of them, at least
+                // [`CLOCK_STEP_RUN`] and 10 ms of device time, have level residuals and host stamps
+                // that advance with their device stamps (a device clock that stands still while a
+                // backlog drains is level too, but its host stamps do not advance); a run that never
+                // does but outlasts the window is a new clock too.
                 self.off_run += 1;
-                self.off_min = self.off_min.min(r);
-                self.off_max = self.off_max.max(r);
-                // A stall's backlog drains with the residual falling one period per pair; a step keeps
-                // it level (within the read jitter).
-                let level = self.off_max - self.off_min < CLOCK_STEP_NS / 10;
-                if r < -CLOCK_STEP_NS || (self.off_run >= CLOCK_STEP_RUN && level) {
-                    // Keep only the pairs since the step began.
-                    let keep = if r < 0 { 0 } else { self.off_run - 1 };
-                    while self.window.len() > keep {
-                        self.window.pop_front();
-                    }
-                    self.fit = None;
+                self.held.push((device.0, host.0, r));
+                let start = self.level_tail_start();
+                let level = self.held.len() - start >= CLOCK_STEP_RUN && {
+                    let (first, last) = (self.held[start], self.held[self.held.len() - 1]);
+                    let device_span = last.0 - first.0;
+                    device_span >= CLOCK_STEP_NS / 5 && 2 * (last.1 - first.1) >= device_span
+                };
+                if level || self.held.len() >= self.capacity {
+                    let start = if level { start } else { 0 };
+                    let held: Vec<(i64, i64)> = self.held.drain(..).skip(start).map(|p| (p.0, p.1)).collect();
+                    self.window.clear();
                     self.off_run = 0;
                     self.steps += 1;
+                    self.window.extend(held);
+                    self.fit = None;
+                    self.refit();
                 }
-            } else {
-                self.off_run = 0;
+                return;
             }
+            self.off_run = 0;
+            self.held.clear();
         }
+        self.push(device.0, host.0);
+    }
+
+    /// Where the held pairs' level tail starts: the last pairs whose residuals lie within 2.5 ms of
+    /// the newest one's (so within 5 ms of each other).
+    fn level_tail_start(&self) -> usize {
+        let Some(&(_, _, r_last)) = self.held.last() else { return 0 };
+        let mut start = self.held.len() - 1;
+        while start > 0 && (self.held[start - 1].2 - r_last).abs() < CLOCK_STEP_NS / 20 {
+            start -= 1;
+        }
+        start
+    }
+
+    /// Count a step and start the fit from the pair `(device, host)` alone.
+    fn restart_with(&mut self, device: i64, host: i64) {
+        self.steps += 1;
+        self.fit = None;
+        self.push(device, host);
+    }
+
+    fn push(&mut self, device: i64, host: i64) {
         if self.window.len() == self.capacity {
             self.window.pop_front();
         }
-        self.window.push_back((device.0, host.0));
+        self.window.push_back((device, host));
         self.since_fit += 1;
         if self.fit.is_none() || self.since_fit >= self.refit_every {
             self.refit();
@@ -199,7 +249,8 @@ impl ClockMap {
         if self.window.len() < 2 {
             if let Some(&(d, h)) = self.window.back() {
                 self.lowered_ns = 0.0;
-                self.fit = Some(ClockFit { device_ref: d, host_ref: h as f64, drift: 0.0, jitter_ns: 0.0 });
+                self.fit =
+                    Some(ClockFit { device_ref: d, host_ref: h as f64, drift: self.drift_prior, jitter_ns: 0.0 });
             }
             return;
         }
@@ -208,13 +259,22 @@ impl ClockMap {
         // Work in offsets relative to the newest pair to keep f64 precision.
         let pts: Vec<(f64, f64)> =
             self.window.iter().map(|&(d, h)| ((d - d_ref) as f64, ((h - h_ref) - (d - d_ref)) as f64)).collect();
+        // Drift needs device time to show: over less than a second of pairs (after a step, or at the
+        // start) the read jitter swamps it (0.4 ms over 30 ms is 1.3 %), and a line that steep
+        // extrapolates the next reads tens of ms off. Such a window keeps the slope already known
+        // (the oscillator did not change with the step) and fits the offset alone.
+        let span = self.window.back().map_or(0, |p| p.0) - self.window.front().map_or(0, |p| p.0);
+        let slope = (span < MIN_DRIFT_SPAN_NS).then_some(self.drift_prior);
         let all: Vec<usize> = (0..pts.len()).collect();
-        let Some((a, b)) = line_fit(&pts, &all) else { return };
+        let Some((a, b)) = line_fit(&pts, &all, slope) else { return };
         let resid: Vec<f64> = pts.iter().map(|&(x, y)| y - (a + b * x)).collect();
         let med = median(&resid);
         let mad = median(&resid.iter().map(|r| (r - med).abs()).collect::<Vec<_>>()) * 1.4826;
         let keep: Vec<usize> = (0..pts.len()).filter(|&i| resid[i] <= med + 3.0 * mad.max(1.0)).collect();
-        let (a, b) = if keep.len() >= 2 { line_fit(&pts, &keep).unwrap_or((a, b)) } else { (a, b) };
+        let (a, b) = if keep.len() >= 2 { line_fit(&pts, &keep, slope).unwrap_or((a, b)) } else { (a, b) };
+        if slope.is_none() {
+            self.drift_prior = b;
+        }
         // The least-squares line runs through the middle of the latency, so it maps device time to
         // "host time plus the mean read latency". Keep its slope (latency that does not trend with
         // time does not bias it) and lower it onto the fastest reads: the 1st percentile of the
@@ -240,13 +300,17 @@ fn low_quantile(mut v: Vec<f64>, q: f64) -> f64 {
     v[i.min(v.len() - 1)]
 }
 
-fn line_fit(pts: &[(f64, f64)], idx: &[usize]) -> Option<(f64, f64)> {
+/// The least-squares line `y = a + b x` through `pts[idx]`, or with its slope given, the offset alone.
+fn line_fit(pts: &[(f64, f64)], idx: &[usize], slope: Option<f64>) -> Option<(f64, f64)> {
     let n = idx.len() as f64;
     if idx.len() < 2 {
         return None;
     }
     let mx = idx.iter().map(|&i| pts[i].0).sum::<f64>() / n;
     let my = idx.iter().map(|&i| pts[i].1).sum::<f64>() / n;
+    if let Some(b) = slope {
+        return Some((my - b * mx, b));
+    }
     let sxx: f64 = idx.iter().map(|&i| (pts[i].0 - mx).powi(2)).sum();
     let sxy: f64 = idx.iter().map(|&i| (pts[i].0 - mx) * (pts[i].1 - my)).sum();
     if sxx <= 0.0 {
@@ -374,6 +438,59 @@ mod tests {
             map.observe(DeviceTime(dev), HostTime(host));
         }
         assert_eq!(map.steps(), 0);
+    }
+
+    /// The clock-jump fault on a machine that pauses the whole process (a loaded CI machine paused
+    /// the daemon for 70 ms): pauses of 40-300 ms before, across and just after the tracker's 400 ms
+    /// backward jump, each draining as a burst of reads; with the device's stamps as sent, and as the
+    /// driver delivers them (never backwards: standing still until the new clock catches up). Exactly
+    /// one step each time (before the fix, a pause soon after the step bent the young fit and gave
+    /// 2-6; a burst at a standing clock was taken for a step; a pause 10 pairs after the step, with the
+    /// drift fitted from those 10, looked like a forward step), and the fit after it maps the new
+    /// clock to within 1 ms.
+    #[test]
+    fn host_pauses_around_a_clock_step_leave_one_step() {
+        let period = 4_166_667i64;
+        for (pause_ms, at, held) in [40i64, 60, 80, 100, 150, 200, 300]
+            .into_iter()
+            .flat_map(|p| [100i64, 300, 355, 365, 370, 400, 460, 470, 480, 500].into_iter().map(move |a| (p, a)))
+            .flat_map(|(p, a)| [(p, a, false), (p, a, true)])
+        {
+            {
+                let mut map = ClockMap::new(1024);
+                let mut state = 99u64;
+                let mut newest = i64::MIN;
+                let pause_start = at * period + 1_000_000;
+                let pause_end = pause_start + pause_ms * 1_000_000;
+                let mut last = (0, 0);
+                for k in 0..960i64 {
+                    let true_dev = k * period;
+                    let jump = if k >= 360 { -400_000_000 } else { 0 };
+                    let mut dev = (true_dev + jump) / 1_000_000 * 1_000_000;
+                    if held {
+                        // The device's stamps as the Liberty driver unwraps them: never backwards, so
+                        // they stand still until the jumped clock catches up.
+                        dev = dev.max(newest);
+                        newest = dev;
+                    }
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    let late = ((state >> 33) % 500_000) as i64;
+                    let mut host = true_dev + late;
+                    if host > pause_start && host < pause_end {
+                        // Read in the burst after the pause, 20 us apart.
+                        host = pause_end + (k - at) * 20_000;
+                    }
+                    map.observe(DeviceTime(dev), HostTime(1_000_000_000 + host));
+                    last = (dev, 1_000_000_000 + true_dev);
+                }
+                assert_eq!(map.steps(), 1, "pause of {pause_ms} ms at pair {at} (held {held}): {:?}", map.fit());
+                let err = map.to_host(DeviceTime(last.0)).unwrap().0 - last.1;
+                assert!(
+                    err.abs() < 1_000_000,
+                    "pause of {pause_ms} ms at pair {at} (held {held}): mapped {err} ns off"
+                );
+            }
+        }
     }
 
     #[test]

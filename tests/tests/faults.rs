@@ -95,25 +95,53 @@ fn injected_faults_are_handled_and_counted_exactly() {
     assert!(bad > 1000, "{bad} invalid centroids");
     assert_eq!(bad_outside, 0);
 
+    // A machine that holds the whole process back for longer than the cameras' queue (4 frames,
+    // 33 ms; a loaded CI machine once did, for 70 ms) makes every camera lose the frames it could not
+    // queue, as a real V4L2 camera would. Those losses are not the faults'. A pause of barely more
+    // than the queue loses a frame in the cameras whose threads the scheduler resumes last and none in
+    // the others, so: a frame a faulted camera lost outside its fault was lost by a camera whose
+    // delivery has no fault (cam0, cam1 or cam4) within 8 ticks too, or lies in a loss of at most 3
+    // frames, 12 of them at most in all. (Checked by hand, pausing the daemon with SIGSTOP for
+    // 40-110 ms at random every 0.3-0.7 s.)
+    let first = take.frames.first().unwrap().tick;
+    let last = take.frames.last().unwrap().tick;
+    let lost = |cam: &str| -> Vec<u64> {
+        let s = seqs(&take, cam);
+        (first..=last).filter(|k| s.binary_search(k).is_err()).collect()
+    };
+    let healthy_lost: Vec<u64> = ["cam0", "cam1", "cam4"].iter().flat_map(|c| lost(c)).collect();
+    let held_back_frames = ["cam0", "cam1", "cam4"].iter().map(|c| lost(c).len()).max().unwrap_or(0) as u64;
+    assert!(held_back_frames <= 60, "the machine held the cameras back for {held_back_frames} frames");
+    let not_the_machines = |cam: &str, fault: &dyn Fn(u64) -> bool| {
+        let outside: Vec<u64> = lost(cam).into_iter().filter(|&k| !fault(k)).collect();
+        let unshared: Vec<u64> =
+            outside.iter().copied().filter(|&k| !healthy_lost.iter().any(|&h| h + 8 >= k && h <= k + 8)).collect();
+        // The unshared losses as runs of consecutive frames.
+        let mut runs: Vec<(u64, u64)> = Vec::new();
+        for &k in &unshared {
+            match runs.last_mut() {
+                Some(r) if r.1 + 1 == k => r.1 = k,
+                _ => runs.push((k, k)),
+            }
+        }
+        assert!(
+            runs.iter().all(|r| r.1 - r.0 < 3) && unshared.len() <= 12,
+            "{cam} lost frames {runs:?} outside its fault that no camera without faults lost near them (theirs: {healthy_lost:?})"
+        );
+    };
+
     // cam2 stalled: nothing in [1, 2) s, everything else there.
     let s2 = seqs(&take, "cam2");
     assert!(s2.iter().all(|&k| !(1.0..2.0).contains(&(k as f64 / RATE))));
-    let gaps: Vec<(u64, u64)> = s2.windows(2).filter(|w| w[1] != w[0] + 1).map(|w| (w[0], w[1])).collect();
-    assert_eq!(gaps, vec![(119, 240)], "cam2's only gap is the stall");
+    not_the_machines("cam2", &|k| (120..240).contains(&k));
 
     // cam3's reader was slow: it lost frames, only inside the window.
-    let s3 = seqs(&take, "cam3");
-    let lost3: u64 = s3.windows(2).map(|w| w[1] - w[0] - 1).sum();
-    assert!(lost3 > 20, "cam3 lost only {lost3} frames");
-    for w in s3.windows(2).filter(|w| w[1] != w[0] + 1) {
-        let t = w[0] as f64 / RATE;
-        assert!((0.9..2.1).contains(&t), "cam3 gap at {t:.3} s");
-    }
+    let lost3 = lost("cam3");
+    assert!(lost3.len() > 20, "cam3 lost only {} frames", lost3.len());
+    not_the_machines("cam3", &|k| (0.9..2.1).contains(&(k as f64 / RATE)));
 
     // Exact accounting: every frame set's missing cameras are the ticks some camera did not deliver,
     // plus the samples that came after their set had gone (cam3's, behind its slow reader).
-    let first = take.frames.first().unwrap().tick;
-    let last = take.frames.last().unwrap().tick;
     let mut not_delivered = 0u64;
     for cam in ["cam0", "cam1", "cam2", "cam3", "cam4"] {
         let s = seqs(&take, cam);
@@ -125,22 +153,42 @@ fn injected_faults_are_handled_and_counted_exactly() {
     // and each of its five cameras' samples is either not delivered or late.
     let skipped = summary["core"]["ticks_without_frames"].as_u64().unwrap();
     assert_eq!(take.frames.len() as u64 + skipped, last - first + 1, "ticks without a frame set, uncounted");
-    assert!(skipped <= 10, "{skipped} ticks without a frame set");
+    assert!(skipped <= 10 + held_back_frames, "{skipped} ticks without a frame set");
     let late = summary["core"]["late_samples"].as_u64().unwrap();
     assert!(late > 0, "the slow reader's frames were all on time?");
     assert_eq!(missing + 5 * skipped, not_delivered + late);
     assert_eq!(summary["camera_frames_missing"].as_u64().unwrap(), missing);
     assert!(summary["core"]["invalid_centroids"].as_u64().unwrap() == bad, "{}", summary["core"]);
 
-    // Reconstruction went on through all of it: outside the camera faults (and their 0.4 s tail) nearly every marker of 41,
-    // inside them (two of five cameras impaired, one mostly garbage) fewer, never none.
+    // Reconstruction went on through all of it: outside the camera faults (and their 0.4 s tail) nearly
+    // every marker of 41 in a whole frame set; inside them (two of five cameras impaired, one mostly
+    // garbage) fewer, never none while no more than the two faulted cameras are missing. (The first
+    // 0.4 s after the faults end keep the fault bound: one loaded run gave 25 points at 2.28 s, while
+    // the stalled and slow cameras catch up.) A set that the machine's pauses left short of cameras
+    // has no bound: which markers 3 or fewer cameras see is the stage's geometry, not the daemon.
+    let fault = |t: f64| (1.0..2.5).contains(&t);
     for f in &take.frames {
         let t = f.tick as f64 / RATE;
-        // (The first 0.4 s after the camera faults end keep the fault bound: one loaded run gave 25
-        // points at 2.28 s, while the stalled and slow cameras catch up.)
-        let least = if (1.0..2.5).contains(&t) { 5 } else { 30 };
-        assert!(f.points.len() >= least, "{} points at {t:.3} s", f.points.len());
+        let least = match f.cameras_missing {
+            0 if !fault(t) => 30,
+            0..=2 if fault(t) => 5,
+            _ => 0,
+        };
+        assert!(
+            f.points.len() >= least,
+            "{} points at {t:.3} s ({} cameras missing, {} out of sync); the frames around it: {:?}",
+            f.points.len(),
+            f.cameras_missing,
+            f.out_of_sync,
+            take.frames
+                .iter()
+                .filter(|g| g.tick + 3 >= f.tick && g.tick <= f.tick + 3)
+                .map(|g| (g.tick, g.points.len(), g.cameras_missing))
+                .collect::<Vec<_>>()
+        );
     }
+    let short = take.frames.iter().filter(|f| !fault(f.tick as f64 / RATE) && f.cameras_missing > 0).count() as u64;
+    assert!(short <= 4 * held_back_frames + 10, "{short} frame sets outside the faults lacked cameras");
 
     // The tracker: poses before, between and after its faults; none malformed.
     let poses: Vec<(f64, [f64; 4])> = take
