@@ -87,6 +87,9 @@ pub struct LibertyStats {
     pub resets: u64,
     /// Decoded records lost because the internal queue was full (should stay 0).
     pub queue_overflow: u64,
+    /// Records after an init sequence that the device stamped before its `Q0` (kept on the clock
+    /// before the clear; see `TimestampUnwrapper::unwrap_ms_at`).
+    pub records_before_clear: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -113,7 +116,15 @@ struct TimestampUnwrapper {
     last: Option<(u32, i64)>,
     /// Last value returned, base included.
     last_ms: Option<i64>,
+    /// A `Q0` sent and not yet seen in the timestamps: when (host), and the gap to continue with.
+    pending: Option<(HostTime, i64)>,
 }
+
+/// After a `Q0`, a timestamp within this (ms) of the time since the `Q0` is of the cleared clock.
+const CLEARED_SLACK_MS: i64 = 100;
+
+/// A device whose timestamps show no clear this long (ms) after the `Q0` did not clear.
+const CLEARED_GIVE_UP_MS: i64 = 1000;
 
 impl TimestampUnwrapper {
     const SPAN: i64 = 1 << 32;
@@ -140,6 +151,35 @@ impl TimestampUnwrapper {
         let ms = self.last_ms.map_or(ms, |l| l.max(ms));
         self.last_ms = Some(ms);
         ms
+    }
+
+    /// Unwrap a record's timestamp read at `host`, applying a pending [`Self::restart_at`] with the
+    /// first timestamp of the cleared clock: one no larger than the time since the `Q0` (plus
+    /// [`CLEARED_SLACK_MS`] of read latency). Records stamped before the device read the `Q0` (sent
+    /// before it read the `P`, still in the tty or the cable after the flush) carry the old clock and
+    /// continue it; unwrapped on the new one they would jump device time ahead by the old clock's
+    /// reading (a probe test saw 750 ms). A device that never clears stays on its own clock.
+    fn unwrap_ms_at(&mut self, raw: u32, host: HostTime) -> (i64, bool) {
+        let mut stale = false;
+        if let Some((at, gap_ms)) = self.pending {
+            let since_ms = (host.0 - at.0) / 1_000_000;
+            if i64::from(raw) <= since_ms.max(0) + CLEARED_SLACK_MS {
+                self.pending = None;
+                self.restart(gap_ms);
+            } else {
+                stale = true;
+                if since_ms > CLEARED_GIVE_UP_MS {
+                    self.pending = None; // the device did not clear: its clock goes on
+                }
+            }
+        }
+        (self.unwrap_ms(raw), stale)
+    }
+
+    /// A `Q0` was sent at `at`: the clock restarts (see [`Self::restart`]) at the first timestamp of
+    /// the cleared clock.
+    fn restart_at(&mut self, at: HostTime, gap_ms: i64) {
+        self.pending = Some((at, gap_ms));
     }
 
     /// The device clock restarts at 0: continue from the last value plus `gap_ms` (at least 1).
@@ -243,7 +283,7 @@ impl<T: Transport> LibertyDriver<T> {
         self.transport.write(cmd::CLEAR_TIMESTAMP)?;
         let now = monotonic_now();
         let gap_ms = self.last_record.map_or(0, |t| (now.0 - t.0) / 1_000_000);
-        self.clock.restart(gap_ms);
+        self.clock.restart_at(now, gap_ms);
         self.transport.write(cmd::CONTINUOUS)?;
         let now = monotonic_now();
         self.phase = Phase::Streaming;
@@ -295,7 +335,8 @@ impl<T: Transport> LibertyDriver<T> {
         self.watchdog_deadline = host.plus_ns(watchdog);
         let seq = self.seq;
         self.seq += 1;
-        let device_ms = self.clock.unwrap_ms(rec.timestamp_ms);
+        let (device_ms, stale) = self.clock.unwrap_ms_at(rec.timestamp_ms, host);
+        self.stats.records_before_clear += u64::from(stale);
         if rec.error != NO_ERROR {
             self.stats.error_records_dropped += 1;
             let silent_for = host.0 - self.last_good.0;
@@ -662,6 +703,32 @@ mod tests {
         let times: Vec<i64> =
             (0..4).map(|_| d.read(Duration::from_secs(5)).unwrap().device_time.unwrap().0 / 1_000_000).collect();
         assert_eq!(times, vec![0xFFFF_FF00, 0xFFFF_FFFF, (1i64 << 32) + 5, (1i64 << 32) + 0x100]);
+    }
+
+    /// After a `Q0`, records the device stamped before it (in flight past the flush) continue the
+    /// old clock; the first stamped by the cleared clock restarts it. (The probe test over a pty saw
+    /// device time jump 750 ms when the in-flight ones were taken for the new clock.) A device that
+    /// never clears keeps its clock.
+    #[test]
+    fn records_stamped_before_the_clear_keep_the_old_clock() {
+        let ms = |v: i64| HostTime(v * 1_000_000);
+        let mut u = TimestampUnwrapper::default();
+        assert_eq!(u.unwrap_ms_at(750, ms(10_000)), (750, false));
+        u.restart_at(ms(10_002), 2);
+        assert_eq!(u.unwrap_ms_at(754, ms(10_003)), (754, true));
+        assert_eq!(u.unwrap_ms_at(758, ms(10_004)), (758, true));
+        // The cleared clock: 0 at the Q0; time continues from 758 plus the 2 ms gap.
+        assert_eq!(u.unwrap_ms_at(3, ms(10_006)), (763, false));
+        assert_eq!(u.unwrap_ms_at(7, ms(10_010)), (767, false));
+
+        let mut u = TimestampUnwrapper::default();
+        assert_eq!(u.unwrap_ms_at(5_000, ms(1)), (5_000, false));
+        u.restart_at(ms(2), 1);
+        for k in 1..=300u32 {
+            let (t, _) = u.unwrap_ms_at(5_000 + 4 * k, ms(2 + 4 * i64::from(k)));
+            assert_eq!(t, 5_000 + 4 * i64::from(k), "a device that does not clear keeps its clock");
+        }
+        assert!(u.pending.is_none());
     }
 
     #[test]

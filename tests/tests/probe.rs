@@ -251,7 +251,10 @@ fn probe_liberty_over_pty_json() {
     // ~120 records piled up in the tty during the 500 ms before the probe opened it: the probe flushed
     // them (its first pose is a record due after the open), and re-initialised the device (one `Q0`).
     assert!(ks[0] >= 110, "first pose is record {} (stale backlog delivered?)", ks[0]);
-    assert!(dev.stats().records_sent >= ks[ks.len() - 1] as u64, "{:?}", dev.stats());
+    // The device sent records k0 .. k0 + records_sent - 1, k0 being the first due after it began
+    // streaming, a few ms after the stage's start (k0 was 2 once on a loaded CI machine): allow 5.
+    assert!(dev.stats().records_sent + 5 >= ks[ks.len() - 1] as u64, "{:?}", dev.stats());
+    assert!(dev.stats().records_sent >= ks.len() as u64, "{:?}", dev.stats());
     assert_eq!(dev.stats().timestamp_clears, 1);
 }
 
