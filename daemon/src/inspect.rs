@@ -91,15 +91,13 @@ pub fn inspect(path: &Path) -> Result<Inspection, InspectError> {
     if path.is_dir() {
         let take = crate::take::TakeContents::read(path)
             .map_err(|e| InspectError::Parse { path: name.clone(), detail: e.to_string() })?;
-        let mut labels: Vec<u32> = take.frames.iter().flat_map(|f| f.points.iter().map(|p| p.track)).collect();
-        labels.sort_unstable();
-        labels.dedup();
+        let labels = crate::export::columns_of(&take).names;
         return Ok(Inspection {
             format: "take".into(),
             frames: Some(take.frames.len() as u64),
             rate_hz: Some(take.meta.frame_rate_hz),
             points: Some(labels.len() as u64),
-            labels: Some(labels.iter().map(|t| format!("T{t:04}")).collect()),
+            labels: Some(labels),
             units: Some("m".into()),
             events: Some(Vec::new()),
             ..Inspection::default()

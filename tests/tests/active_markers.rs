@@ -9,7 +9,8 @@
 //! distance). The acceptance of issue 4: 0 label errors. Reported besides: the fraction of
 //! (marker, frame) pairs with the marker seen by 2+ cameras (so reconstructable) whose point carries
 //! its label, counted from the time every marker has been decoded once, and the time to the first
-//! decode and to every marker decoded.
+//! decode and to every marker decoded. The take's C3D export (`mocap export`) names the decoded
+//! markers' trajectories by marker, checked the same way.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::HashMap;
@@ -43,6 +44,9 @@ struct Outcome {
     seen2: usize,
     seen2_labelled: usize,
     contradictions_logged: Vec<(u64, String, String)>,
+    /// Samples in the exported C3D's columns named by a marker, and those nearest another marker.
+    exported_labelled: usize,
+    export_errors: usize,
 }
 
 fn run_stage(name: &str, scenario: &str, seconds: u32) -> Outcome {
@@ -114,10 +118,34 @@ fn run_stage(name: &str, scenario: &str, seconds: u32) -> Outcome {
             }
         }
     }
+    // `mocap export`'s C3D, written and read back: the decoded markers are trajectories named by
+    // the marker, and every sample in one is nearest that marker.
+    let c3d = mocapd::export::take_to_c3d(&take).unwrap();
+    let mut bytes = Vec::new();
+    mocap_engine::formats::c3d::write_c3d(&mut bytes, &c3d).unwrap();
+    let c3d = mocap_engine::formats::c3d::read_c3d(&bytes).unwrap();
+    for (col, label) in c3d.point_labels.iter().enumerate() {
+        let Some(&want) = index.get(label.trim()) else {
+            assert!(label.starts_with('T'), "column {label:?} is neither a marker nor a track");
+            continue;
+        };
+        for (i, row) in c3d.frames.iter().enumerate() {
+            let Some(p) = &row[col] else { continue };
+            let tick = u64::from(c3d.first_frame) - 1 + i as u64;
+            let pos = Point3::new(f64::from(p.xyz[0]), f64::from(p.xyz[1]), f64::from(p.xyz[2])) / 1e3;
+            let truth = stage.truth(tick);
+            let nearest = (0..truth.markers.len())
+                .min_by(|&a, &b| (truth.markers[a] - pos).norm().total_cmp(&(truth.markers[b] - pos).norm()))
+                .unwrap();
+            out.exported_labelled += 1;
+            out.export_errors += usize::from(nearest != want);
+        }
+    }
     println!(
         "{name}: {} frames, {} labelled points, {} label errors ({:?}), {} labelled points > 1 cm from \
          every marker (at most {:.1} mm); first decode after {:.3} s, every one of the {} markers decoded after {:?} s; \
-         labelled {:.4} of the (marker, frame) pairs seen by 2+ cameras from then on",
+         labelled {:.4} of the (marker, frame) pairs seen by 2+ cameras from then on; exported C3D: {} samples \
+         in marker columns, {} nearest another marker",
         out.frames,
         out.labelled_points,
         out.label_errors,
@@ -128,14 +156,20 @@ fn run_stage(name: &str, scenario: &str, seconds: u32) -> Outcome {
         names.len(),
         out.all_decoded_s,
         out.seen2_labelled as f64 / out.seen2.max(1) as f64,
+        out.exported_labelled,
+        out.export_errors,
     );
     out
 }
 
 /// Labelled points far from every marker are rare (<= 0.1 %) and still nearest their own marker
-/// (checked as label errors): biased reconstructions, not labelling mistakes.
+/// (checked as label errors): biased reconstructions, not labelling mistakes. And `mocap export`
+/// carries the labels: its C3D's marker columns hold exactly the labelled points.
 fn check_far(o: &Outcome) {
     assert!(o.far * 1000 <= o.labelled_points, "{} of {} labelled points > 1 cm off", o.far, o.labelled_points);
+    // The export's marker columns hold exactly the labelled points, none nearest another marker.
+    assert_eq!(o.exported_labelled, o.labelled_points, "labelled points in the C3D's marker columns");
+    assert_eq!(o.export_errors, 0, "exported samples nearest another marker");
 }
 
 /// Crossing hands (the two hands' markers pass within ~3.3 cm, feet cross), 20 s: 0 label errors; the
