@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """OpenCV's threshold + connectedComponentsWithStats on the frame `cargo bench -p mocapd --bench detect`
-leaves in target/bench-detect-frame.pgm (1280x1024, 8-bit, 40 markers), one thread, for issue 4's
+leaves in target/bench-detect-frame.pgm (1280x1024, 8-bit, 60 markers), one thread, for issue 4's
 speed ratio. Usage: bench/opencv_detect.py [FRAME.pgm] [REPEATS]."""
 import json
 import statistics

@@ -1,5 +1,6 @@
-//! 2D detection cost (issue 4's target: under 2 ms a frame): a 1280 x 1024 8-bit frame with 40
-//! Gaussian markers (3-12 px across) on a noisy background, fixed threshold and adaptive threshold.
+//! 2D detection cost (issue 4's target: at least 1 Gpx/s on one core, 5x OpenCV): a 1280 x 1024
+//! 8-bit frame with 60 Gaussian markers (3-12 px across, one in each cell of a 10 x 6 grid, placed at
+//! random in it) on a noisy background, fixed threshold and adaptive threshold.
 //! Run: `cargo bench -p mocapd --bench detect`; it leaves the frame in target/bench-detect-frame.pgm for
 //! bench/opencv_detect.py. Figures go to BENCHMARKS.md.
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
@@ -19,8 +20,10 @@ fn frame() -> GrayImage {
     for v in f.iter_mut() {
         *v = 12.0 + 6.0 * next();
     }
-    for _ in 0..40 {
-        let (cx, cy) = (20.0 + next() * (w as f64 - 40.0), 20.0 + next() * (h as f64 - 40.0));
+    // Cells of 128 x 170 px; a marker's centre keeps 16 px from its cell's edges, so none touch.
+    for cell in 0..60 {
+        let (gx, gy) = ((cell % 10) as f64 * 128.0, (cell / 10) as f64 * (h as f64 / 6.0));
+        let (cx, cy) = (gx + 16.0 + next() * 96.0, gy + 16.0 + next() * (h as f64 / 6.0 - 32.0));
         let sigma = 0.75 + next() * 2.25; // 4 sigma = 3..12 px
         let r = (4.0 * sigma).ceil() as i64 + 1;
         for y in (cy as i64 - r)..=(cy as i64 + r) {
@@ -44,11 +47,11 @@ fn bench(c: &mut Criterion) {
     }
     let fixed = DetectParams { threshold: Threshold::Fixed(64), ..DetectParams::default() };
     let found = detect(&img, &fixed, None, None).unwrap().len();
-    assert!((36..=40).contains(&found), "{found} blobs (some of the 40 may touch)");
-    c.bench_function("detect_1280x1024_40_markers_fixed", |b| b.iter(|| detect(&img, &fixed, None, None).unwrap()));
+    assert_eq!(found, 60, "{found} blobs of 60 markers");
+    c.bench_function("detect_1280x1024_60_markers_fixed", |b| b.iter(|| detect(&img, &fixed, None, None).unwrap()));
     let adaptive =
         DetectParams { threshold: Threshold::Adaptive { window: 31, offset: 40 }, ..DetectParams::default() };
-    c.bench_function("detect_1280x1024_40_markers_adaptive", |b| {
+    c.bench_function("detect_1280x1024_60_markers_adaptive", |b| {
         b.iter(|| detect(&img, &adaptive, None, None).unwrap())
     });
 }
