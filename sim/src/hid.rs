@@ -338,8 +338,9 @@ mod tests {
     }
 
     /// Paced: reports arrive at the tracker rate on CLOCK_MONOTONIC, and the driver's clock map,
-    /// fitted on 1 s of reports, maps device time to host time within 2 ms of the read stamps
-    /// (scheduling jitter on a shared 2-core machine bounds this, not the fit).
+    /// fitted on 1 s of reports, maps device time to host time within 2 ms of the read stamps, as a
+    /// median over the last 40 (scheduling jitter on a shared 2-core machine bounds this, not the
+    /// fit).
     #[test]
     fn paced_reports_arrive_at_the_tracker_rate() {
         let s = stage(3600.0);
@@ -347,13 +348,22 @@ mod tests {
         let mut d = HidTracker::new(t, HidTrackerConfig::default(), info());
         d.start().unwrap();
         let first = d.read(Duration::from_secs(1)).unwrap();
-        let mut last = first.clone();
+        let mut reads = vec![first.clone()];
         for _ in 0..240 {
-            last = d.read(Duration::from_secs(1)).unwrap();
+            reads.push(d.read(Duration::from_secs(1)).unwrap());
         }
+        let last = &reads[reads.len() - 1];
         let host_s = last.host_time.secs_since(first.host_time);
         assert!((0.95..1.2).contains(&host_s), "240 reports took {host_s} s");
-        let mapped = d.device_to_host(last.device_time.unwrap()).unwrap();
-        assert!((mapped.0 - last.host_time.0).abs() < 2_000_000, "mapped {mapped:?} vs {:?}", last.host_time);
+        // Read stamp minus mapped device time over the last 40 reports: the read latency. Its median
+        // is small; one read can be late by a VM's descheduling (a CI run saw 8.9 ms on the last one),
+        // so single reads are not held to it, but none may come before its mapped time by 2 ms.
+        let mut late: Vec<i64> = reads[reads.len() - 40..]
+            .iter()
+            .map(|r| r.host_time.0 - d.device_to_host(r.device_time.unwrap()).unwrap().0)
+            .collect();
+        late.sort_unstable();
+        assert!(late[20].abs() < 2_000_000, "median read latency against the map {} ns: {late:?}", late[20]);
+        assert!(late[0] > -2_000_000, "a read 2 ms before its mapped time: {late:?}");
     }
 }
