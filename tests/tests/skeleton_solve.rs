@@ -64,59 +64,11 @@ fn walk_take_solves_to_the_true_skeleton() {
     let stage = mocap_sim::Stage::new(toml::from_str(SIM).unwrap()).unwrap();
     let bvh = read_bvh(&std::fs::read_to_string(&bvh_path).unwrap()).unwrap();
     assert_eq!(bvh.frames.len() as u64, report["frames"].as_u64().unwrap());
-    let c = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -std::f64::consts::FRAC_PI_2);
-
-    let (mut sq_pos, mut n_pos, mut sq_ang, mut n_ang) = (0.0, 0usize, 0.0, 0usize);
-    let mut worst_joint = (0.0f64, String::new());
-    let mut per_joint: std::collections::BTreeMap<String, (f64, usize)> = Default::default();
-    let mut lengths: Vec<Vec<f64>> = vec![Vec::new(); bvh.joints.len()];
-    let mut lowest = f64::INFINITY;
-    for (f, row) in bvh.frames.iter().enumerate() {
-        let tick = first_tick + f as u64;
-        let t = stage.tick_time_s(tick);
-        let truth = stage.pose(t);
-        let world = world_transforms_of_row(&bvh, row);
-        for (k, joint) in bvh.joints.iter().enumerate() {
-            let Some(j) = JOINT_NAMES.iter().position(|n| *n == joint.name) else { continue };
-            let p = world_of_bvh(&world[k].1);
-            let e = (p - truth.joint_position(j)).norm();
-            sq_pos += e * e;
-            n_pos += 1;
-            let pj = per_joint.entry(joint.name.clone()).or_default();
-            pj.0 += e * e;
-            pj.1 += 1;
-            if e > worst_joint.0 {
-                worst_joint = (e, format!("{} at frame {f}", joint.name));
-            }
-            if let Some(parent) = joint.parent {
-                lengths[k].push((world[k].1 - world[parent].1).norm() / 100.0);
-            }
-            if ["l_ankle", "r_ankle", "l_toe", "r_toe"].contains(&joint.name.as_str()) {
-                lowest = lowest.min(p.z);
-            }
-            // Local rotation (BVH axes -> world axes) against the truth's parent^-1 * child.
-            let parent_world = match joint.parent {
-                Some(pk) => UnitQuaternion::from_rotation_matrix(&world[pk].0),
-                None => UnitQuaternion::identity(),
-            };
-            let local_bvh = parent_world.inverse() * UnitQuaternion::from_rotation_matrix(&world[k].0);
-            let local = c.inverse() * local_bvh * c;
-            let true_local = match mocap_sim::performer::Performer::segment_index(&joint.name)
-                .and_then(|i| stage.performer().joints()[i].parent)
-            {
-                Some(tp) => truth.world_from_segment[tp].rotation.inverse() * truth.world_from_segment[j].rotation,
-                None => truth.world_from_segment[j].rotation,
-            };
-            let a = (local.inverse() * true_local).angle();
-            sq_ang += a * a;
-            n_ang += 1;
-        }
-    }
+    let Scores { rms_mm, rms_deg, per_joint, worst_joint, lengths, lowest, .. } =
+        score(&stage, &bvh, |f| stage.tick_time_s(first_tick + f as u64));
     for (name, (sq, n)) in &per_joint {
         println!("  {name:>12}: {:.2} mm RMS", (sq / *n as f64).sqrt() * 1e3);
     }
-    let rms_mm = (sq_pos / n_pos as f64).sqrt() * 1e3;
-    let rms_deg = (sq_ang / n_ang as f64).sqrt().to_degrees();
     println!(
         "joint centres RMS {rms_mm:.2} mm (worst {:.2} mm: {}), local rotations RMS {rms_deg:.2} deg",
         worst_joint.0 * 1e3,
@@ -154,6 +106,79 @@ fn walk_take_solves_to_the_true_skeleton() {
 }
 
 /// `mocap solve` of a take: the report (JSON) and the BVH read back.
+/// A solved BVH scored against the simulator's truth, BVH frame `f` at stage time `time_of(f)`.
+struct Scores {
+    /// Joint centres against the true joints, RMS, mm.
+    rms_mm: f64,
+    /// Local joint rotations against the truth's parent^-1 * child, RMS, degrees.
+    rms_deg: f64,
+    /// Per joint: sum of squared position errors (m^2) and count.
+    per_joint: std::collections::BTreeMap<String, (f64, usize)>,
+    /// The largest position error (m) and where.
+    worst_joint: (f64, String),
+    /// Per BVH joint, the bone length to its parent in each frame, m.
+    lengths: Vec<Vec<f64>>,
+    /// Lowest ankle or toe joint, m.
+    lowest: f64,
+    /// Per BVH joint, its solved world position in each frame.
+    solved: Vec<Vec<Point3<f64>>>,
+}
+
+fn score(stage: &mocap_sim::Stage, bvh: &mocap_engine::formats::bvh::Bvh, time_of: impl Fn(usize) -> f64) -> Scores {
+    // BVH axes (y up) -> world axes (z up).
+    let c = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -std::f64::consts::FRAC_PI_2);
+    let (mut sq_pos, mut n_pos, mut sq_ang, mut n_ang) = (0.0, 0usize, 0.0, 0usize);
+    let mut s = Scores {
+        rms_mm: 0.0,
+        rms_deg: 0.0,
+        per_joint: Default::default(),
+        worst_joint: (0.0, String::new()),
+        lengths: vec![Vec::new(); bvh.joints.len()],
+        lowest: f64::INFINITY,
+        solved: vec![Vec::new(); bvh.joints.len()],
+    };
+    for (f, row) in bvh.frames.iter().enumerate() {
+        let truth = stage.pose(time_of(f));
+        let world = world_transforms_of_row(bvh, row);
+        for (k, joint) in bvh.joints.iter().enumerate() {
+            let p = world_of_bvh(&world[k].1);
+            s.solved[k].push(p);
+            let Some(j) = JOINT_NAMES.iter().position(|n| *n == joint.name) else { continue };
+            let e = (p - truth.joint_position(j)).norm();
+            sq_pos += e * e;
+            n_pos += 1;
+            let pj = s.per_joint.entry(joint.name.clone()).or_default();
+            pj.0 += e * e;
+            pj.1 += 1;
+            if e > s.worst_joint.0 {
+                s.worst_joint = (e, format!("{} at frame {f}", joint.name));
+            }
+            if let Some(parent) = joint.parent {
+                s.lengths[k].push((world[k].1 - world[parent].1).norm() / 100.0);
+            }
+            if ["l_ankle", "r_ankle", "l_toe", "r_toe"].contains(&joint.name.as_str()) {
+                s.lowest = s.lowest.min(p.z);
+            }
+            // Local rotation (BVH axes -> world axes) against the truth's parent^-1 * child.
+            let parent_world = match joint.parent {
+                Some(pk) => UnitQuaternion::from_rotation_matrix(&world[pk].0),
+                None => UnitQuaternion::identity(),
+            };
+            let local = c.inverse() * parent_world.inverse() * UnitQuaternion::from_rotation_matrix(&world[k].0) * c;
+            let true_local = match stage.performer().joints()[j].parent {
+                Some(tp) => truth.world_from_segment[tp].rotation.inverse() * truth.world_from_segment[j].rotation,
+                None => truth.world_from_segment[j].rotation,
+            };
+            let a = (local.inverse() * true_local).angle();
+            sq_ang += a * a;
+            n_ang += 1;
+        }
+    }
+    s.rms_mm = (sq_pos / n_pos as f64).sqrt() * 1e3;
+    s.rms_deg = (sq_ang / n_ang as f64).sqrt().to_degrees();
+    s
+}
+
 fn solve_take(dir: &Path, take: &Path, rom: &Path, name: &str) -> (Value, mocap_engine::formats::bvh::Bvh) {
     let bvh_path = dir.join(format!("{name}.bvh"));
     let out = Command::new(binary("mocap"))
@@ -203,45 +228,7 @@ fn planted_walk_solves_with_locked_feet() {
     let stage = mocap_sim::Stage::new(config).unwrap();
     let first_tick = report["first_tick"].as_u64().unwrap();
     let time_of = |f: usize| stage.tick_time_s(first_tick + f as u64);
-    let c = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -std::f64::consts::FRAC_PI_2);
-
-    let (mut sq_pos, mut n_pos, mut sq_ang, mut n_ang) = (0.0, 0usize, 0.0, 0usize);
-    let mut lengths: Vec<Vec<f64>> = vec![Vec::new(); bvh.joints.len()];
-    let mut lowest = f64::INFINITY;
-    // Solved world positions per BVH joint and frame.
-    let mut solved: Vec<Vec<Point3<f64>>> = vec![Vec::new(); bvh.joints.len()];
-    for (f, row) in bvh.frames.iter().enumerate() {
-        let truth = stage.pose(time_of(f));
-        let world = world_transforms_of_row(&bvh, row);
-        for (k, joint) in bvh.joints.iter().enumerate() {
-            let p = world_of_bvh(&world[k].1);
-            solved[k].push(p);
-            let Some(j) = JOINT_NAMES.iter().position(|n| *n == joint.name) else { continue };
-            let e = (p - truth.joint_position(j)).norm();
-            sq_pos += e * e;
-            n_pos += 1;
-            if let Some(parent) = joint.parent {
-                lengths[k].push((world[k].1 - world[parent].1).norm() / 100.0);
-            }
-            if ["l_ankle", "r_ankle", "l_toe", "r_toe"].contains(&joint.name.as_str()) {
-                lowest = lowest.min(p.z);
-            }
-            let parent_world = match joint.parent {
-                Some(pk) => UnitQuaternion::from_rotation_matrix(&world[pk].0),
-                None => UnitQuaternion::identity(),
-            };
-            let local = c.inverse() * parent_world.inverse() * UnitQuaternion::from_rotation_matrix(&world[k].0) * c;
-            let true_local = match stage.performer().joints()[j].parent {
-                Some(tp) => truth.world_from_segment[tp].rotation.inverse() * truth.world_from_segment[j].rotation,
-                None => truth.world_from_segment[j].rotation,
-            };
-            let a = (local.inverse() * true_local).angle();
-            sq_ang += a * a;
-            n_ang += 1;
-        }
-    }
-    let rms_mm = (sq_pos / n_pos as f64).sqrt() * 1e3;
-    let rms_deg = (sq_ang / n_ang as f64).sqrt().to_degrees();
+    let Scores { rms_mm, rms_deg, lengths, lowest, solved, .. } = score(&stage, &bvh, time_of);
     let bone_range = lengths
         .iter()
         .filter_map(|l| Some(l.iter().copied().reduce(f64::max)? - l.iter().copied().reduce(f64::min)?))
