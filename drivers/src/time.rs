@@ -95,10 +95,8 @@ pub struct ClockMap {
     refit_every: usize,
     since_fit: usize,
     fit: Option<ClockFit>,
-    /// Consecutive pairs late on the fit by more than a step.
-    off_run: usize,
-    /// Those pairs (device, host, residual), kept out of the window until they prove a step or the
-    /// run ends.
+    /// The consecutive pairs late on the fit by more than a step (device, host, residual), kept out
+    /// of the window until they prove a step or the run ends.
     held: Vec<(i64, i64, i64)>,
     /// The drift of the last window long enough to show it ([`MIN_DRIFT_SPAN_NS`]); 0 before one.
     drift_prior: f64,
@@ -140,7 +138,6 @@ impl ClockMap {
             refit_every: 16,
             since_fit: 0,
             fit: None,
-            off_run: 0,
             held: Vec::new(),
             drift_prior: 0.0,
             steps: 0,
@@ -158,11 +155,10 @@ impl ClockMap {
         if let Some(pred) = self.to_host(device) {
             let r = host.0 - pred.0 - self.lowered_ns.round() as i64;
             if r < -CLOCK_STEP_NS {
-                // Host earlier than the fit predicts: the device clock went back. The fit starts afresh
-                // from this pair.
+                // Host earlier than the fit predicts (no latency does that): the device clock jumped
+                // ahead. The fit starts afresh from this pair.
                 self.held.clear();
                 self.window.clear();
-                self.off_run = 0;
                 self.restart_with(device.0, host.0);
                 return;
             }
@@ -177,7 +173,6 @@ impl ClockMap {
                 // that advance with their device stamps (a device clock that stands still while a
                 // backlog drains is level too, but its host stamps do not advance); a run that never
                 // does but outlasts the window is a new clock too.
-                self.off_run += 1;
                 self.held.push((device.0, host.0, r));
                 let start = self.level_tail_start();
                 let level = self.held.len() - start >= CLOCK_STEP_RUN && {
@@ -189,7 +184,6 @@ impl ClockMap {
                     let start = if level { start } else { 0 };
                     let held: Vec<(i64, i64)> = self.held.drain(..).skip(start).map(|p| (p.0, p.1)).collect();
                     self.window.clear();
-                    self.off_run = 0;
                     self.steps += 1;
                     self.window.extend(held);
                     self.fit = None;
@@ -197,7 +191,6 @@ impl ClockMap {
                 }
                 return;
             }
-            self.off_run = 0;
             self.held.clear();
         }
         self.push(device.0, host.0);
