@@ -13,9 +13,9 @@
 //!    the shortest segment between the rays.
 //! 3. **Support.** Each candidate is projected into every other camera; its support is the number of
 //!    cameras with a 2D point within `2 x max_reprojection_px`.
-//! 4. **Greedy acceptance** in order of (support descending, chord ascending): a candidate whose two
-//!    points are both still unused gathers the nearest unused point of every other camera within
-//!    `2 x max_reprojection_px`, is triangulated (N-view least squares, then Gauss-Newton on the
+//! 4. **Greedy acceptance** in order of (support descending, near a seed first, chord ascending): a
+//!    candidate whose two points are both still unused gathers the nearest unused point of every
+//!    other camera within `2 x max_reprojection_px`, is triangulated (N-view least squares, then Gauss-Newton on the
 //!    reprojection error), and sheds its worst ray while that ray reprojects further than
 //!    `max_reprojection_px` (re-solving each time). The refined point then re-associates: in every
 //!    camera the nearest unused point within `max_reprojection_px` of its projection (swapping a
@@ -43,6 +43,9 @@
 //! the nearest point to one prediction may be the other marker's, and the global ranking decides
 //! better than the order of the seeds. Stages 2 to 4 then run on the points no seed took, so a frame whose markers are all
 //! tracked costs one small solve per marker instead of the pair search over every camera pair.
+//! There, a candidate within [`SEED_MATCH_M`] of any seed ranks before the others of its support: a
+//! marker seen by only two cameras (no seed can take it) keeps its points from a ghost whose two
+//! crossing rays happen to meet more closely.
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
@@ -71,6 +74,11 @@ pub const SEED_MIN_RAYS: usize = 3;
 /// Seeds closer than this to another seed, metres, are left to the full search (markers passing
 /// close: crossing hands, a marker next to its neighbour on a finger).
 pub const SEED_ISOLATION_M: f64 = 0.03;
+
+/// A candidate within this distance of a seed, metres, ranks before the others of its support: a
+/// marker seen by two cameras near where its track predicts it beats a ghost of two crossing rays
+/// that took one of its points (the tracker's base gate plus the depth error of a two-view midpoint).
+pub const SEED_MATCH_M: f64 = 0.015;
 
 /// Tuning of [`Reconstructor`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -230,15 +238,19 @@ struct Candidate {
     chord_m: f64,
     /// Number of other cameras with a 2D point near the candidate's projection.
     support: u32,
+    /// Within [`SEED_MATCH_M`] of a seed (a track's prediction): of two candidates with the same
+    /// support, the one a track expects goes first.
+    near_seed: bool,
 }
 
-/// Processing order of candidates, ascending: support descending, then chord ascending (the bits of
-/// a non-negative float order like the float), then the observation indices (determinism).
-type Rank = (Reverse<u32>, u64, u32, u32);
+/// Processing order of candidates, ascending: support descending, then those near a seed first,
+/// then chord ascending (the bits of a non-negative float order like the float), then the observation
+/// indices (determinism).
+type Rank = (Reverse<u32>, Reverse<bool>, u64, u32, u32);
 
 impl Candidate {
     fn rank(&self) -> Rank {
-        (Reverse(self.support), self.chord_m.to_bits(), self.a, self.b)
+        (Reverse(self.support), Reverse(self.near_seed), self.chord_m.to_bits(), self.a, self.b)
     }
 }
 
@@ -359,6 +371,9 @@ impl Reconstructor {
         self.generate_candidates();
         stats.candidates = self.candidates.len();
         self.score_candidates();
+        if self.params.seed_from_tracks {
+            self.mark_near_seeds(seeds);
+        }
         self.candidates.sort_unstable_by_key(Candidate::rank);
         self.accept(&mut points, &mut stats);
         stats.accepted = points.len();
@@ -424,6 +439,7 @@ impl Reconstructor {
 
     /// Before stage 2: the seeds take their points (see the module documentation).
     fn accept_seeds(&mut self, seeds: &[Point3<f64>], points: &mut Vec<Point3D>, stats: &mut FrameStats) {
+        self.seed_order.clear();
         if seeds.is_empty() || self.observations.is_empty() {
             stats.seeds_unused += seeds.len();
             return;
@@ -539,11 +555,29 @@ impl Reconstructor {
                                 position: cp.midpoint,
                                 chord_m: cp.chord_m,
                                 support: 0,
+                                near_seed: false,
                             });
                         }
                     }
                 }
             }
+        }
+    }
+
+    /// Mark the candidates near a seed (`seed_order`, the finite seeds sorted by x, is left by
+    /// `accept_seeds`).
+    fn mark_near_seeds(&mut self, seeds: &[Point3<f64>]) {
+        if self.seed_order.is_empty() {
+            return;
+        }
+        let r2 = SEED_MATCH_M * SEED_MATCH_M;
+        for candidate in &mut self.candidates {
+            let p = candidate.position;
+            let from = self.seed_order.partition_point(|(x, _)| *x < p.x - SEED_MATCH_M);
+            candidate.near_seed = self.seed_order[from..]
+                .iter()
+                .take_while(|(x, _)| *x <= p.x + SEED_MATCH_M)
+                .any(|&(_, i)| (seeds[i as usize] - p).norm_squared() <= r2);
         }
     }
 
@@ -1204,6 +1238,37 @@ mod tests {
             assert_eq!(p.camera_mask, 0xff);
         }
         assert_eq!(stats.unused_2d, 0);
+    }
+
+    /// A marker M seen by two cameras only (0 and 2), camera 0's point 0.4 px off (noise), and a
+    /// second point in camera 0 whose ray crosses camera 2's ray through M exactly, 0.25 m deeper: the
+    /// ghost pair has chord 0, M's pair a few tenths of a millimetre. With no seed the ghost ranks first
+    /// and takes camera 2's point; a seed near M (a track's prediction; two rays are too few for the
+    /// seed to take them itself) ranks M's pair first.
+    #[test]
+    fn a_two_camera_marker_near_its_track_beats_a_tighter_ghost() {
+        let cams = ring_cameras(8);
+        let m = Point3::new(0.1, 0.0, 1.0);
+        let g = m + (m - cams[2].center()).normalize() * 0.25;
+        let mut points2d: Vec<Vec<Point2<f64>>> = vec![Vec::new(); cams.len()];
+        points2d[0] = vec![cams[0].project(&m).unwrap() + Vector2::new(0.0, 0.4), cams[0].project(&g).unwrap()];
+        points2d[2] = vec![cams[2].project(&m).unwrap()];
+        let chord = |a: &Point2<f64>| closest_points(&cams[0].ray(a), &cams[2].ray(&points2d[2][0])).unwrap().chord_m;
+        let (real, ghost) = (chord(&points2d[0][0]), chord(&points2d[0][1]));
+        assert!(ghost < 1e-9 && real > 1e-4 && real < 0.008, "chords {real} {ghost}");
+        let seed = [m + Vector3::new(0.002, -0.003, 0.001)];
+        let mut rec = Reconstructor::new(cams.clone(), ReconstructionParams::default());
+        let (unseeded, _) = rec.reconstruct(&points2d);
+        assert_eq!(unseeded.len(), 1, "{unseeded:?}");
+        assert!((unseeded[0].position - g).norm() < 1e-3, "without a seed the ghost wins: {unseeded:?}");
+        let (seeded, stats) = rec.reconstruct_seeded(&points2d, &seed);
+        assert_eq!((stats.seeded, stats.seeds_unused), (0, 1), "two rays: the seed itself takes nothing");
+        assert_eq!(seeded.len(), 1, "{seeded:?}");
+        assert!((seeded[0].position - m).norm() < 2e-3, "the seed's marker wins: {seeded:?}");
+        assert_eq!(seeded[0].observations, vec![(0, 0), (2, 0)]);
+        let params = ReconstructionParams { seed_from_tracks: false, ..ReconstructionParams::default() };
+        let (off, _) = Reconstructor::new(cams, params).reconstruct_seeded(&points2d, &seed);
+        assert!((off[0].position - g).norm() < 1e-3, "seeds are ignored when seeding is off: {off:?}");
     }
 
     /// (e) Hostile input: NaN, infinities, out-of-image points, empty lists, missing cameras, extra

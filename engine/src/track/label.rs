@@ -31,12 +31,16 @@
 //! Then, per frame:
 //!
 //! - labels stay on track ids;
+//! - a track back after a gap (its marker missing in the frame before) keeps its label only if its
+//!   point fits the present mates within half the rigid tolerance: the tracker reacquired it through
+//!   a gate widened by the gap, and near a crossing that can be the neighbour's point
+//!   ([`LabelStats::returns_rejected`]);
 //! - consistency: each labelled marker's distances to the labelled markers of its own segment are
 //!   checked against the learned ones ([`LabelParams::rigid_tolerance_m`]);
 //! - swaps: when two inconsistent labels become consistent by exchanging them (the tracker swapped two
 //!   markers that passed close), they are exchanged ([`LabelStats::swaps_fixed`]);
-//! - a label its segment contradicts (the other markers of the segment agree among themselves, not with
-//!   it) is dropped at once; a pair of markers that disagree with each other, with no third to tell
+//! - a label its segment contradicts (the other markers of the segment agree among themselves, and
+//!   any of them not with it) is dropped at once; a pair of markers that disagree with each other, with no third to tell
 //!   which is wrong, for [`LabelParams::drop_after_frames`] frames loses both labels;
 //! - re-labelling: every marker without a point this frame gets a predicted position: with three or
 //!   more labelled markers on its segment, their learned positions moved onto the current ones by
@@ -48,6 +52,10 @@
 //!   of its learned distances, near its last sighting). Unlabelled
 //!   tracks are assigned to the predictions globally (Hungarian), inside the gate of each prediction
 //!   and only when every distance to the labelled markers of the segment matches the learned one.
+//!   A missing marker with two or more mates present is also pinned by them: the one unlabelled point
+//!   at all of their learned distances (within half the rigid tolerance) is its point even with no
+//!   prediction (a sighting too old for the history, or a last sighting that was a neighbour's point
+//!   after a tracker swap), unless a second point fits as well or another missing marker pins it too.
 //!   A new track that no prediction explains (a reflection, a ghost point) stays unlabelled: that is
 //!   how a reappearing marker is told apart from a new point.
 
@@ -637,6 +645,15 @@ pub const HISTORY_FRAMES: usize = 240;
 /// Frames two markers must have been labelled together before their distance's spread counts.
 const MIN_PAIR_FRAMES: u32 = 24;
 
+/// Tolerance of a pinned point ([`Labeller::pins`]), as a fraction of
+/// [`LabelParams::rigid_tolerance_m`]: tighter than the consistency check, since a pin has no
+/// prediction behind it.
+const PIN_TOLERANCE_OF_RIGID: f64 = 0.5;
+
+/// Cost of a pinned pair in the relabelling assignment, as a fraction of the widest prediction gate
+/// (leaving a marker unlabelled costs the whole gate).
+const PIN_COST_OF_GATE: f64 = 0.9;
+
 /// Counters of a [`Labeller`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LabelStats {
@@ -652,6 +669,9 @@ pub struct LabelStats {
     pub swaps_fixed: u64,
     /// Labels taken off a track because its segment contradicted it.
     pub labels_dropped: u64,
+    /// Of those, labels taken off a track that came back after a gap and did not fit its segment
+    /// within the pin tolerance (the tracker's widened gate may have given it a neighbour's point).
+    pub returns_rejected: u64,
     /// Finite points left unlabelled, summed over the labelled frames.
     pub unlabelled_points: u64,
 }
@@ -806,8 +826,9 @@ impl Labeller {
                     }
                 }
             }
+            let rejected = self.verify_returning(frame, points);
             self.check_consistency(points);
-            self.relabel(frame, points, &usable);
+            self.relabel(frame, points, &usable, &rejected);
         }
         // Bookkeeping: last sightings, the history, the learned distances.
         let slot = (frame % HISTORY_FRAMES as u64) as usize;
@@ -884,6 +905,35 @@ impl Labeller {
             .iter()
             .filter_map(|&q| pos(q).map(|pq| ((p - pq).norm() - self.ref_distance(k, q)).abs()))
             .collect()
+    }
+
+    /// Labels whose track was missing in the frame before and is back: the tracker gave it a point
+    /// through a gate widened by the gap, which near a crossing can be a neighbour's. Such a label stays
+    /// only if its point fits the present mates that did not come back with it within the pin
+    /// tolerance (as a point labelled without a prediction must); otherwise it is taken off, and the
+    /// pair (marker, point) is returned so the re-labelling of this frame does not give it back.
+    fn verify_returning(&mut self, frame: u64, points: &[(u32, Point3<f64>)]) -> Vec<(usize, usize)> {
+        let n = self.template.len();
+        let back = |k: usize| self.last_seen[k].is_some_and(|(f, _)| f.saturating_add(1) < frame);
+        let returning: Vec<usize> = (0..n).filter(|&k| self.current[k].is_some() && back(k)).collect();
+        if returning.is_empty() {
+            return Vec::new();
+        }
+        let tol = PIN_TOLERANCE_OF_RIGID * self.params.rigid_tolerance_m;
+        let cur = self.current.clone();
+        let steady = |q: usize| if returning.contains(&q) { None } else { cur[q].map(|i| points[i].1) };
+        let mut rejected = Vec::new();
+        for &k in &returning {
+            let Some(i) = cur[k] else { continue };
+            if self.deviations(k, &points[i].1, steady).iter().any(|d| *d > tol) {
+                self.unbind(k);
+                self.inconsistent[k] = 0;
+                self.stats.labels_dropped += 1;
+                self.stats.returns_rejected += 1;
+                rejected.push((k, i));
+            }
+        }
+        rejected
     }
 
     fn check_consistency(&mut self, points: &[(u32, Point3<f64>)]) {
@@ -985,7 +1035,7 @@ impl Labeller {
                     let pq = pos(q).unwrap_or(p);
                     self.deviations(q, &pq, |r| if r == k { None } else { pos(r) }).iter().all(|d| *d <= tol)
                 });
-            if mates_agree && bad * 2 > dev.len() {
+            if mates_agree {
                 drop.push(k);
             } else {
                 self.inconsistent[k] += 1;
@@ -1138,7 +1188,50 @@ impl Labeller {
         }
     }
 
-    fn relabel(&mut self, frame: u64, points: &[(u32, Point3<f64>)], usable: &[bool]) {
+    /// Per missing marker, the unlabelled point its segment pins down, if one does: the only
+    /// unlabelled point at the learned distance (within half [`LabelParams::rigid_tolerance_m`]) from
+    /// each of two or more present mates, and no other missing marker's pinned point. Two mates leave
+    /// a circle of places, so this is evidence only when unique; it needs no prediction, so it labels
+    /// a marker whose last sighting is stale or was a wrongly labelled point (after a tracker swap).
+    fn pins(
+        &self,
+        missing: &[usize],
+        unlabelled: &[usize],
+        points: &[(u32, Point3<f64>)],
+        pos: impl Fn(usize) -> Option<Point3<f64>> + Copy,
+    ) -> Vec<Option<usize>> {
+        let tol = PIN_TOLERANCE_OF_RIGID * self.params.rigid_tolerance_m;
+        let mut per_point = vec![0u32; unlabelled.len()];
+        let mut pins: Vec<Option<usize>> = missing
+            .iter()
+            .map(|&k| {
+                if self.mates[k].iter().filter(|&&q| pos(q).is_some()).count() < 2 {
+                    return None;
+                }
+                let mut found = None;
+                for (ui, &i) in unlabelled.iter().enumerate() {
+                    if self.deviations(k, &points[i].1, pos).iter().all(|d| *d <= tol) {
+                        if found.is_some() {
+                            return None;
+                        }
+                        found = Some(ui);
+                    }
+                }
+                if let Some(ui) = found {
+                    per_point[ui] += 1;
+                }
+                found
+            })
+            .collect();
+        for pin in &mut pins {
+            if pin.is_some_and(|ui| per_point[ui] > 1) {
+                *pin = None;
+            }
+        }
+        pins
+    }
+
+    fn relabel(&mut self, frame: u64, points: &[(u32, Point3<f64>)], usable: &[bool], rejected: &[(usize, usize)]) {
         let n = self.template.len();
         let missing: Vec<usize> = (0..n).filter(|&k| self.current[k].is_none()).collect();
         if missing.is_empty() {
@@ -1155,18 +1248,22 @@ impl Labeller {
         let cur = self.current.clone();
         let pos = |q: usize| cur[q].map(|i| points[i].1);
         let worst_gate = self.params.relabel_gate_m.max(self.params.local_gate_m);
+        let pins = self.pins(&missing, &unlabelled, points, pos);
+        // A pinned pair costs as much as a prediction's near miss: a prediction that agrees wins.
+        let pin_cost = (PIN_COST_OF_GATE * worst_gate).powi(2);
         let choice = assign_with_none(missing.len(), unlabelled.len(), worst_gate * worst_gate, |mi, ui| {
-            let pred = preds[mi]?;
             let p = points[unlabelled[ui]].1;
-            let d2 = (p - pred.position).norm_squared();
-            if d2 > pred.gate * pred.gate {
-                return None;
-            }
             let k = missing[mi];
-            if self.deviations(k, &p, pos).iter().any(|d| *d > tol) {
+            if rejected.contains(&(k, unlabelled[ui])) || self.deviations(k, &p, pos).iter().any(|d| *d > tol) {
                 return None;
             }
-            Some(d2)
+            if let Some(pred) = preds[mi] {
+                let d2 = (p - pred.position).norm_squared();
+                if d2 <= pred.gate * pred.gate {
+                    return Some(d2);
+                }
+            }
+            (pins[mi] == Some(ui)).then_some(pin_cost)
         });
         for (mi, c) in choice.into_iter().enumerate() {
             let Some(ui) = c else { continue };
@@ -1408,6 +1505,91 @@ mod tests {
         assert_eq!(labeller.stats().swaps_fixed, 1);
         assert!(wrong_frames <= close_frames, "{wrong_frames} wrong frames");
         assert_eq!(labeller.stats().labels_dropped, 0);
+    }
+
+    /// A marker hidden for longer than the history (300 frames: no local prediction is left) while its
+    /// segment moves comes back on a new track: its two present mates pin it, so it is labelled the
+    /// frame it reappears, unless a second unlabelled point (the marker's place turned 180 degrees about
+    /// the mates' axis: the same two distances) makes the pin ambiguous, when neither is labelled.
+    #[test]
+    fn a_marker_pinned_by_two_mates_is_relabelled_after_a_long_gap() {
+        let tpl = figure();
+        let mut labeller = Labeller::new(tpl.clone(), LabelParams::default());
+        let pivot = tpl.positions_m[12];
+        for f in 0..400u64 {
+            let t = f as f64 / 120.0;
+            let arm = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -0.8 * t);
+            let pos = |k: usize| {
+                let a = tpl.positions_m[k];
+                Point3::from(if tpl.segments[k] == 3 { pivot + arm * (a - pivot) } else { a })
+            };
+            let mut input: Vec<(u32, Point3<f64>)> = Vec::new();
+            let mut truth = Vec::new();
+            for k in 0..tpl.len() {
+                if k == 13 && (30..330).contains(&f) {
+                    continue;
+                }
+                input.push((if k == 13 && f >= 330 { 1000 } else { k as u32 }, pos(k)));
+                truth.push(Some(k));
+            }
+            if (330..340).contains(&f) {
+                let (a, b) = (pos(12), pos(14));
+                let axis = nalgebra::Unit::new_normalize(b - a);
+                let turned = a + UnitQuaternion::from_axis_angle(&axis, std::f64::consts::PI) * (pos(13) - a);
+                input.push((1001, turned));
+                truth.push(None);
+            }
+            let labels = labeller.update(f, &input);
+            let at = |id: u32| input.iter().position(|(i, _)| *i == id).map(|i| labels[i]);
+            match f {
+                330..=339 => {
+                    assert_eq!(at(1000), Some(None), "frame {f}: ambiguous pin");
+                    assert_eq!(at(1001), Some(None), "frame {f}: ambiguous pin");
+                }
+                340.. => assert_eq!(labels, truth, "frame {f}"),
+                _ => assert_eq!(labels, truth, "frame {f}"),
+            }
+        }
+        assert_eq!(labeller.stats().relabels, 1);
+    }
+
+    /// A marker's track comes back after a 4-frame gap on a point 9 mm from the marker (a neighbour's
+    /// point the tracker's widened gate took): its distances to both mates are off by 8-9 mm, inside
+    /// the consistency tolerance (12 mm) but not the pin tolerance (6 mm), so the label comes off and
+    /// is not given back to that point; the marker's own point, on a new track the next frame, is.
+    #[test]
+    fn a_track_back_from_a_gap_on_a_neighbours_point_loses_its_label() {
+        let tpl = figure();
+        let mut labeller = Labeller::new(tpl.clone(), LabelParams::default());
+        let m13 = Point3::from(tpl.positions_m[13]);
+        let off = m13 + (tpl.positions_m[13] - tpl.positions_m[12]).normalize() * 0.009;
+        let ref_d = |p: &Point3<f64>, k: usize| {
+            ((p - Point3::from(tpl.positions_m[k])).norm() - (m13.coords - tpl.positions_m[k]).norm()).abs()
+        };
+        for k in [12, 14] {
+            assert!(ref_d(&off, k) > 0.006 && ref_d(&off, k) < 0.012, "{k}: {}", ref_d(&off, k));
+        }
+        for f in 0..40u64 {
+            let mut input: Vec<(u32, Point3<f64>)> = Vec::new();
+            for (k, a) in tpl.positions_m.iter().enumerate() {
+                let p = Point3::from(*a);
+                match (k, f) {
+                    (13, 20..=23) => {}
+                    (13, 24) => input.push((13, off)),
+                    (13, 25..) => input.push((500, p)),
+                    _ => input.push((k as u32, p)),
+                }
+            }
+            let labels = labeller.update(f, &input);
+            let at = |id: u32| input.iter().position(|(i, _)| *i == id).map(|i| labels[i]);
+            match f {
+                24 => assert_eq!(at(13), Some(None), "the returning track keeps no label"),
+                25.. => assert_eq!(at(500), Some(Some(13)), "frame {f}"),
+                _ => {}
+            }
+        }
+        assert_eq!(labeller.stats().returns_rejected, 1);
+        assert_eq!(labeller.stats().relabels, 1);
     }
 
     /// A marker hidden for 40 frames (its track retired by the real tracker) comes back on a new track
