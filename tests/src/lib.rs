@@ -137,3 +137,78 @@ pub fn mount_small_tmpfs(bytes: u64) -> Option<TmpfsMount> {
         }
     }
 }
+
+/// Watches this machine for stalls while a real-time test runs: a thread that asks to wake every
+/// millisecond and records each wake-up later than [`StallWatch::THRESHOLD`]. A virtual machine
+/// whose host deschedules it, or a core taken by other work, stalls every process on it, the daemon
+/// under test too; a real-time guarantee (no frame dropped) can only be asked of a run the machine
+/// did not stall. Drop or [`StallWatch::stop`] ends the thread.
+pub struct StallWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Vec<std::time::Duration>>>,
+}
+
+impl StallWatch {
+    /// A wake-up this much later than asked counts as a stall.
+    pub const THRESHOLD: std::time::Duration = std::time::Duration::from_millis(15);
+
+    /// Start watching.
+    pub fn start() -> StallWatch {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let mut stalls = Vec::new();
+            let period = std::time::Duration::from_millis(1);
+            let mut last = std::time::Instant::now();
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                std::thread::sleep(period);
+                let now = std::time::Instant::now();
+                let late = now.duration_since(last).saturating_sub(period);
+                if late >= Self::THRESHOLD {
+                    stalls.push(late);
+                }
+                last = now;
+            }
+            stalls
+        });
+        StallWatch { stop, thread: Some(thread) }
+    }
+
+    /// Stop watching; the stalls seen (how late each wake-up was), in order.
+    pub fn stop(mut self) -> Vec<std::time::Duration> {
+        self.finish()
+    }
+
+    fn finish(&mut self) -> Vec<std::time::Duration> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.take().and_then(|t| t.join().ok()).unwrap_or_default()
+    }
+}
+
+impl Drop for StallWatch {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::StallWatch;
+
+    /// A child shell stops this process for 60 ms (SIGSTOP, then SIGCONT), as a host that
+    /// deschedules the VM stops everything on it: the watch sees one stall of about that length.
+    #[test]
+    fn a_stopped_process_is_seen_as_a_stall() {
+        let watch = StallWatch::start();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let status = std::process::Command::new("sh")
+            .arg("-c")
+            .arg(format!("kill -STOP {0}; sleep 0.06; kill -CONT {0}", std::process::id()))
+            .status();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let stalls = watch.stop();
+        assert!(status.as_ref().is_ok_and(|s| s.success()), "{status:?}");
+        println!("stalls: {stalls:?}");
+        assert!(stalls.iter().any(|d| d.as_millis() >= 40), "{stalls:?}");
+    }
+}
