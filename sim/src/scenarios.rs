@@ -5,7 +5,8 @@
 //! - **Crossing hands** ([`crossing_hands_pose`]): the performer stands at the origin facing +x, the
 //!   torso upright and still, and steps in place (one foot lifted every [`STEP_PERIOD_S`] / 2, the
 //!   lifted foot crossed in front of the other on alternate steps: hip flexion 40 deg, knee 50 deg,
-//!   hip adduction up to 15 deg). The arms alternate every [`ARM_CYCLE_S`] / 2 between a clap (palms
+//!   hip adduction up to 30 deg: the lifted ankle passes 12.7 cm beyond the standing one, in front
+//!   of and above it). The arms alternate every [`ARM_CYCLE_S`] / 2 between a clap (palms
 //!   facing, the hands meeting at the midline) and a crossing: the left hand palm up and 4.3 cm higher,
 //!   the right palm down 4.3 cm lower, sliding past each other until each wrist is 17 cm beyond the
 //!   midline, so the markers on the back of the forearms and hands (`LFRM`, `LFIN` under the left
@@ -167,7 +168,7 @@ fn crossing_hands_local(perf: &Performer, t: f64) -> (Isometry3<f64>, [UnitQuate
     for (side, hip, knee, ankle, lift) in
         [(1.0, L_HIP, L_KNEE, L_ANKLE, lift_l), (-1.0, R_HIP, R_KNEE, R_ANKLE, lift_r)]
     {
-        let adduct = 15f64.to_radians() * lift * cross;
+        let adduct = 30f64.to_radians() * lift * cross;
         local[hip] = ry(-40f64.to_radians() * lift) * rx(-side * adduct);
         local[knee] = ry(50f64.to_radians() * lift);
         local[ankle] = ry(10f64.to_radians() * lift);
@@ -226,8 +227,9 @@ mod tests {
     /// The crossing-hands trial, 8 s at 240 Hz: the closest approach between a left-hand/wrist marker
     /// and a right-hand/wrist marker is 1.4..3.5 cm (spheres of 14 mm never overlap, and they do pass
     /// within 3.5 cm; measured 33.0 mm, LFIN-RFIN), the hands pass each other (each wrist > 10 cm
-    /// beyond the midline), the lifted foot swings towards the other (the ankles within 10 cm
-    /// side to side, not passing each other), and the lower foot stays on the floor.
+    /// beyond the midline), the lifted foot crosses in front of the other (the ankles pass each other
+    /// side to side by more than 10 cm, staying more than 6 cm apart in 3D, with foot markers of the
+    /// two feet within 6 cm of each other), and the lower foot stays on the floor.
     #[test]
     fn crossing_hands_cross_and_come_close() {
         let perf = Performer::new(0.007, 1.2);
@@ -235,6 +237,9 @@ mod tests {
         let right = ["RWRA", "RWRB", "RFIN", "RFRM"].map(idx);
         let (mut closest, mut pair) = (f64::INFINITY, (0, 0));
         let (mut min_y_l, mut feet_gap) = (f64::INFINITY, f64::INFINITY);
+        let (left_foot, right_foot) =
+            (["LANK", "LHEE", "LTOE", "LMT5"].map(idx), ["RANK", "RHEE", "RTOE", "RMT5"].map(idx));
+        let (mut feet_closest, mut ankles_3d) = (f64::INFINITY, f64::INFINITY);
         let mut low_max = 0.0f64;
         for k in 0..(8 * 240) {
             let t = f64::from(k) / 240.0;
@@ -250,6 +255,12 @@ mod tests {
                 }
             }
             min_y_l = min_y_l.min(pose.joint_position(L_WRIST).y);
+            for &a in &left_foot {
+                for &b in &right_foot {
+                    feet_closest = feet_closest.min((mk[a] - mk[b]).norm());
+                }
+            }
+            ankles_3d = ankles_3d.min((pose.joint_position(L_ANKLE) - pose.joint_position(R_ANKLE)).norm());
             feet_gap = feet_gap.min(pose.joint_position(L_ANKLE).y - pose.joint_position(R_ANKLE).y);
             let low =
                 perf.world_capsules(&pose).iter().map(|c| c.a.z.min(c.b.z) - c.radius_m).fold(f64::INFINITY, f64::min);
@@ -264,11 +275,15 @@ mod tests {
         );
         assert!((0.014..0.035).contains(&closest), "{closest}");
         assert!(min_y_l < -0.10);
-        // The lifted foot swings in front of and towards the other (hip adduction up to 15 deg): the
-        // ankles come within 10 cm side to side (standing: the hip width, 18 cm), but do not pass
-        // each other.
-        println!("closest ankles side to side: {:.3} m", feet_gap);
-        assert!(feet_gap < 0.10 && feet_gap > 0.0, "ankles {feet_gap} m apart at the closest");
+        // The lifted foot crosses in front of the other (hip adduction up to 30 deg): standing, the
+        // ankles are the hip width (18 cm) apart side to side; crossed, the left one is 12.7 cm to
+        // the right of the right one (measured), in front and above, so the feet never meet.
+        println!(
+            "closest ankles side to side: {feet_gap:.3} m; in 3D {ankles_3d:.3} m; closest foot markers {feet_closest:.3} m"
+        );
+        assert!(feet_gap < -0.10, "the ankles pass each other by {feet_gap} m only");
+        assert!(ankles_3d > 0.06, "the ankles come {ankles_3d} m close");
+        assert!(feet_closest < 0.06, "the feet's markers stay {feet_closest} m apart");
         assert!(low_max < 0.01, "the performer floats {low_max}");
     }
 

@@ -3,7 +3,7 @@
 //!
 //! How small a 3D error can be is the stage's geometry, not the software: a ray's error is the
 //! pixel noise times range / focal length. So the test first computes the bound for the default
-//! stage (1280 x 1024 sensors, f = 1150 px, a 4 m ring): with 0.3 px it is 0.81 mm (asserted above
+//! stage (1280 x 1024 sensors, f = 1150 px, a 4 m ring): with 0.3 px it is 0.82 mm (asserted above
 //! 0.6 mm), so no unbiased estimator can meet the target there. It then runs a stage of the
 //! cameras such a target is written for: 2432 x 2048 sensors with 3.45 um pixels (the Vicon Vantage 5
 //! class) behind 12.5 mm lenses, so f = 12.5 / 0.00345 = 3623 px, on the same 4 m ring, 8 cameras,
@@ -12,19 +12,19 @@
 //! simulator has three props; the error per point does not depend on the count.)
 //!
 //! Bounds (each frame's nearest point within 5 mm of each true marker):
-//! - 3D RMS error <= 0.3 mm, the figure. Measured 0.257 mm (the default stage's bound: 0.813).
+//! - 3D RMS error <= 0.3 mm, the figure. Measured 0.259 mm (the default stage's bound: 0.822).
 //! - The points whose rays all come from their marker's own blobs (99 % of them): RMS <= 1.05 x the
 //!   Cramer-Rao bound of their own camera sets (computed from the projection Jacobians at the true
-//!   marker, with the simulator's per-axis sigma of 0.3 / sqrt(2) px). Measured 0.247 mm against
-//!   0.246 mm: correspondence, triangulation and Gauss-Newton refinement are as good as any unbiased
+//!   marker, with the simulator's per-axis sigma of 0.3 / sqrt(2) px). Measured 0.248 mm against
+//!   0.248 mm: correspondence, triangulation and Gauss-Newton refinement are as good as any unbiased
 //!   estimator can be with those rays. ~39 000 points pin the RMS to ~0.4 %; the margin is for the
 //!   noise clamp and rays shed as outliers.
 //! - The others, which took a merged blob (two markers' images run together, biased towards the
-//!   other) or a reflection in some camera, <= 1.5 % of the points: measured 0.76 %, RMS 0.87 mm.
+//!   other) or a reflection in some camera, <= 1.5 % of the points: measured 0.78 %, RMS 0.87 mm.
 //!   Their error is the blob's bias, which within the reprojection gate no test on one point can
 //!   tell from noise.
 //! - At least 99 % of the (marker, frame) pairs seen by 2+ cameras reconstructed (measured all);
-//!   duplicates (a second point within 5 mm of a marker) <= 0.1 % (measured 20 of 39 528).
+//!   duplicates (a second point within 5 mm of a marker) <= 0.1 % (measured 20 of 39 423).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use mocap_engine::camera::jacobian::project_with_jacobian;

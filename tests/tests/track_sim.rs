@@ -329,11 +329,11 @@ fn crossing_cfg() -> StageConfig {
 /// crossing cycles of the arms, the feet crossing on alternate steps; 8 cameras, 0.3 px noise, 0.5
 /// reflections per camera frame): 0 label swaps, 0 wrong labels, and at least 99.5 % of the frames
 /// fully labelled (every marker seen by 2+ cameras carries its own label). Measured (release, this
-/// machine, 0.45 ms per frame for both lanes, 32 s):
-/// - default tracker: 0 label swaps, 0 wrong point-frames, 71 969 of 72 000 frames fully labelled
-///   (99.957 %; 99.999 % of the marker-frames seen by 2+ cameras), 30 track identity swaps (all
-///   LFRM -> RFRM, a dormant track taking the other forearm's point after both were hidden);
-/// - the greedy tracker before issue 4, with the same labeller: 0 label swaps, 99.961 %, 271 track
+/// machine, 0.42 ms per frame for both lanes, 31 s):
+/// - default tracker: 0 label swaps, 0 wrong point-frames, 71 965 of 72 000 frames fully labelled
+///   (99.951 %; 99.999 % of the marker-frames seen by 2+ cameras), 35 track identity swaps (LFRM <->
+///   RFRM, a dormant track taking the other forearm's point after both were hidden);
+/// - the greedy tracker before issue 4, with the same labeller: 0 label swaps, 99.956 %, 263 track
 ///   identity swaps.
 ///
 /// The frames not fully labelled are single frames where a marker seen by exactly two cameras was
