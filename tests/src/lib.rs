@@ -138,6 +138,34 @@ pub fn mount_small_tmpfs(bytes: u64) -> Option<TmpfsMount> {
     }
 }
 
+/// The truth marker nearest to `p` and its distance, m (`None` for no markers).
+pub fn nearest_marker(p: &nalgebra::Point3<f64>, markers: &[nalgebra::Point3<f64>]) -> Option<(usize, f64)> {
+    markers.iter().enumerate().map(|(k, q)| (k, (p - q).norm())).min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// Per reconstructed point, the truth marker it images: the nearest one within `max_m` (points
+/// farther from every marker are ghosts or biased, and map to none).
+pub fn true_markers(
+    points: &[nalgebra::Point3<f64>],
+    markers: &[nalgebra::Point3<f64>],
+    max_m: f64,
+) -> Vec<Option<usize>> {
+    points.iter().map(|p| nearest_marker(p, markers).filter(|(_, d)| *d <= max_m).map(|(k, _)| k)).collect()
+}
+
+/// The simulator's marker set as a labelling template: its T-pose marker positions with the point
+/// on the floor under the pelvis as origin, segments from `MarkerDef::segment`.
+pub fn sim_template(perf: &mocap_sim::performer::Performer) -> mocap_engine::track::label::LabelTemplate {
+    let pose = perf.t_pose();
+    let pelvis = pose.joint_position(mocap_sim::performer::PELVIS);
+    let origin = nalgebra::Vector3::new(pelvis.x, pelvis.y, 0.0);
+    mocap_engine::track::label::LabelTemplate {
+        names: perf.markers().iter().map(|m| m.name.to_string()).collect(),
+        segments: perf.markers().iter().map(|m| m.segment).collect(),
+        positions_m: perf.marker_positions(&pose).iter().map(|p| p.coords - origin).collect(),
+    }
+}
+
 /// Watches this machine for stalls while a real-time test runs: a thread that asks to wake every
 /// millisecond and records each wake-up later than [`StallWatch::THRESHOLD`]. A virtual machine
 /// whose host deschedules it, or a core taken by other work, stalls every process on it, the daemon

@@ -18,7 +18,7 @@ use std::process::Command;
 
 use mocap_engine::track::active::{CodeBook, CodeBookParams};
 use mocap_sim::Stage;
-use mocap_tests::{python_script, record_take, reference_python};
+use mocap_tests::{nearest_marker, python_script, record_take, reference_python};
 use mocapd::config::Config;
 use mocapd::take::TakeContents;
 use nalgebra::Point3;
@@ -82,13 +82,7 @@ fn run_stage(name: &str, scenario: &str, seconds: u32) -> Outcome {
             let Some(&label) = label_of.get(&p.track) else { continue };
             out.labelled_points += 1;
             let pos = Point3::from(p.position_m);
-            let (nearest, d) = truth
-                .markers
-                .iter()
-                .enumerate()
-                .map(|(k, q)| (k, (pos - q).norm()))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .unwrap();
+            let (nearest, d) = nearest_marker(&pos, &truth.markers).unwrap();
             let want = *index.get(label).unwrap_or_else(|| panic!("label {label:?} is no marker"));
             if nearest != want {
                 out.label_errors += 1;

@@ -7,27 +7,15 @@ use std::f64::consts::TAU;
 use std::time::Instant;
 
 use mocap_engine::reconstruct::{ReconstructionParams, Reconstructor};
-use mocap_engine::track::label::{label_static, LabelError, LabelParams, LabelTemplate, Labeller};
+use mocap_engine::track::label::{label_static, LabelError, LabelParams, Labeller};
 use mocap_engine::track::{Tracker, TrackerParams};
-use mocap_sim::performer::{Performer, PELVIS};
+use mocap_sim::performer::Performer;
 use mocap_sim::{Stage, StageConfig};
+use mocap_tests::{sim_template, true_markers};
 use nalgebra::{Point2, Point3, Vector3};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-
-/// The simulator's marker set as a template: its T-pose marker positions with the pelvis's floor point
-/// as origin, segments from `MarkerDef::segment`.
-fn sim_template(perf: &Performer) -> LabelTemplate {
-    let pose = perf.t_pose();
-    let pelvis = pose.joint_position(PELVIS);
-    let origin = Vector3::new(pelvis.x, pelvis.y, 0.0);
-    LabelTemplate {
-        names: perf.markers().iter().map(|m| m.name.to_string()).collect(),
-        segments: perf.markers().iter().map(|m| m.segment).collect(),
-        positions_m: perf.marker_positions(&pose).iter().map(|p| p.coords - origin).collect(),
-    }
-}
 
 /// Box-Muller: one standard normal draw.
 fn gauss(rng: &mut Pcg64) -> f64 {
@@ -128,18 +116,7 @@ fn label_static_refuses_walking_frames_and_too_few_points() {
 
 /// Per point of a frame, the true marker: the nearest truth marker within 1 cm.
 fn true_labels(points: &[Point3<f64>], truth: &[Point3<f64>]) -> Vec<Option<usize>> {
-    points
-        .iter()
-        .map(|p| {
-            let (k, d) = truth
-                .iter()
-                .enumerate()
-                .map(|(k, q)| (k, (p - q).norm()))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .unwrap_or((0, f64::INFINITY));
-            (d <= 0.01).then_some(k)
-        })
-        .collect()
+    true_markers(points, truth, 0.01)
 }
 
 /// What one simulated take gave.

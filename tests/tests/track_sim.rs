@@ -23,11 +23,11 @@ use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
 use mocap_engine::reconstruct::{ReconstructionParams, Reconstructor};
-use mocap_engine::track::label::{LabelParams, LabelTemplate, Labeller};
+use mocap_engine::track::label::{LabelParams, Labeller};
 use mocap_engine::track::{Tracker, TrackerParams, TrackerStats};
-use mocap_sim::performer::{Performer, PELVIS};
 use mocap_sim::scenarios::{KNOCKED_OFF_MARKER, KNOCK_OFF_AT_S, SECOND_PERFORMER_PREFIX};
 use mocap_sim::{Scenario, Stage, StageConfig};
+use mocap_tests::{sim_template, true_markers};
 use nalgebra::{Point2, Point3, Vector3};
 
 /// The tracker before issue 4, kept verbatim in behaviour for the before/after comparison: constant
@@ -85,19 +85,6 @@ impl GreedyTracker {
             }
         }
         ids
-    }
-}
-
-/// The simulator's marker set as a template (as in `labelling.rs`): its T-pose marker positions with
-/// the pelvis's floor point as origin, segments from `MarkerDef::segment`.
-fn sim_template(perf: &Performer) -> LabelTemplate {
-    let pose = perf.t_pose();
-    let pelvis = pose.joint_position(PELVIS);
-    let origin = Vector3::new(pelvis.x, pelvis.y, 0.0);
-    LabelTemplate {
-        names: perf.markers().iter().map(|m| m.name.to_string()).collect(),
-        segments: perf.markers().iter().map(|m| m.segment).collect(),
-        positions_m: perf.marker_positions(&pose).iter().map(|p| p.coords - origin).collect(),
     }
 }
 
@@ -219,18 +206,7 @@ fn run(cfg: StageConfig, ticks: u64, labelled: bool) -> Run {
         seeder.borrow().live_predictions(tick, &mut seeds);
         let (points, _) = recon.reconstruct_seeded(&frames, &seeds);
         let positions: Vec<Point3<f64>> = points.iter().map(|p| p.position).collect();
-        let truth_of: Vec<Option<usize>> = positions
-            .iter()
-            .map(|p| {
-                let (k, d) = truth
-                    .iter()
-                    .enumerate()
-                    .map(|(k, q)| (k, (p - q).norm()))
-                    .min_by(|a, b| a.1.total_cmp(&b.1))
-                    .unwrap_or((0, f64::INFINITY));
-                (d <= 0.01).then_some(k)
-            })
-            .collect();
+        let truth_of = true_markers(&positions, &truth, 0.01);
         for lane in &mut lanes {
             let ids = (lane.tracker)(tick, &positions);
             for (&id, tm) in ids.iter().zip(&truth_of) {
