@@ -40,8 +40,9 @@
 //! - swaps: when two inconsistent labels become consistent by exchanging them (the tracker swapped two
 //!   markers that passed close), they are exchanged ([`LabelStats::swaps_fixed`]);
 //! - a label its segment contradicts (the other markers of the segment agree among themselves, and
-//!   any of them not with it) is dropped at once; a pair of markers that disagree with each other, with no third to tell
-//!   which is wrong, for [`LabelParams::drop_after_frames`] frames loses both labels;
+//!   any of them not with it) is dropped at once; a pair of markers that disagree with each other,
+//!   with no third to tell which is wrong, for [`LabelParams::drop_after_frames`] frames loses both
+//!   labels;
 //! - re-labelling: every marker without a point this frame gets a predicted position: with three or
 //!   more labelled markers on its segment, their learned positions moved onto the current ones by
 //!   Kabsch's rigid fit; otherwise, its own last position moved with the rigid motion of the markers
