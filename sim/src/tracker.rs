@@ -102,6 +102,10 @@ pub struct SimLibertyStats {
     pub timestamp_clears: u64,
     /// Bytes discarded by `flush_input`.
     pub bytes_flushed: u64,
+    /// Index of the first and of the last record produced ([`crate::TrackerTruth::record`]).
+    pub first_record: Option<i64>,
+    /// See `first_record`.
+    pub last_record: Option<i64>,
 }
 
 /// The device end of a simulated Polhemus Liberty, as a [`Transport`] (see the [module docs](self)).
@@ -242,6 +246,8 @@ impl SimLibertyTransport {
         let device_ms = (m.truth.device_time_s * 1e3 + jump_ms + 1e-6).floor() as i64;
         let ts = (device_ms - self.ts_origin_ms).rem_euclid(1 << 32) as u32;
         self.stats.records_sent += 1;
+        self.stats.first_record.get_or_insert(m.truth.record);
+        self.stats.last_record = Some(m.truth.record);
         if self.binary {
             let rec = PnoRecord {
                 preamble: PREAMBLE_LIBERTY,

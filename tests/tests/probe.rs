@@ -251,10 +251,18 @@ fn probe_liberty_over_pty_json() {
     // ~120 records piled up in the tty during the 500 ms before the probe opened it: the probe flushed
     // them (its first pose is a record due after the open), and re-initialised the device (one `Q0`).
     assert!(ks[0] >= 110, "first pose is record {} (stale backlog delivered?)", ks[0]);
-    // The device sent records k0 .. k0 + records_sent - 1, k0 being the first due after it began
-    // streaming, a few ms after the stage's start (k0 was 2 once on a loaded CI machine): allow 5.
-    assert!(dev.stats().records_sent + 5 >= ks[ks.len() - 1] as u64, "{:?}", dev.stats());
-    assert!(dev.stats().records_sent >= ks.len() as u64, "{:?}", dev.stats());
+    // Every pose is a record the device sent: within the first and last it produced (the first is
+    // the one due when it began streaming, some ms after the stage's start: 2 and 7 records late on
+    // loaded CI machines), and no more poses than records.
+    let st = dev.stats();
+    let (first, last) = (st.first_record.unwrap(), st.last_record.unwrap());
+    assert!(
+        first <= ks[0] && ks[ks.len() - 1] <= last,
+        "poses {}..={} from records {first}..={last}: {st:?}",
+        ks[0],
+        ks[ks.len() - 1]
+    );
+    assert!(st.records_sent >= ks.len() as u64, "{st:?}");
     assert_eq!(dev.stats().timestamp_clears, 1);
 }
 
